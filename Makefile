@@ -1,0 +1,29 @@
+# Every target creates .venv on a fresh machine before it runs.
+PY      := .venv/bin/python
+PIP     := .venv/bin/pip
+STAMP   := .venv/.installed
+OUT     ?= outputs/demo
+
+.PHONY: demo test bench venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	python3 -m venv .venv
+	$(PIP) install -q --upgrade pip
+	# The CPU build of torch first: anything later that asks for torch then finds it satisfied.
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	MUJOCO_GL=egl .venv/bin/d3f demo --out $(OUT)
+
+test: $(STAMP)
+	MUJOCO_GL=egl $(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	MUJOCO_GL=egl .venv/bin/d3f bench all
+
+clean:
+	rm -rf .venv outputs build *.egg-info

@@ -1,0 +1,110 @@
+"""Typed service configuration: dataclasses loaded from YAML under deploy/, with `--set a.b=value` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+log = logging.getLogger(__name__)
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclasses.dataclass
+class BusConfig:
+    """How a service joins Zenoh. Peers need a listen endpoint so that gossip can build a mesh."""
+
+    mode: str = "peer"  # peer | client
+    listen: list = dataclasses.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    connect: list = dataclasses.field(default_factory=list)
+    multicast_scouting: bool = False
+    connect_timeout_ms: int = -1  # -1: clients wait for the router instead of failing
+    shared_memory: bool = True
+
+    def validate(self) -> None:
+        if self.mode not in ("peer", "client"):
+            raise ConfigError(f"bus.mode must be 'peer' or 'client', got {self.mode!r}")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError("bus.mode 'client' needs at least one bus.connect endpoint")
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, where)
+    if tp is bool:
+        if isinstance(value, str):
+            if value.lower() in ("true", "1", "yes", "on"):
+                return True
+            if value.lower() in ("false", "0", "no", "off"):
+                return False
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected a boolean, got {value!r}")
+    if tp in (int, float):
+        try:
+            return tp(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: expected {tp.__name__}, got {value!r}") from None
+    if tp is str:
+        return str(value)
+    if tp is list or origin is list:
+        if isinstance(value, str):
+            value = yaml.safe_load(value) if value.startswith("[") else [v for v in value.split(",") if v]
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: dict, where: str = "config") -> T:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)} (known: {sorted(names)})")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    obj = cls(**kwargs)
+    if hasattr(obj, "validate"):
+        obj.validate()
+    return obj
+
+
+def _set_path(data: dict, dotted: str, value: str) -> None:
+    parts = dotted.split(".")
+    node = data
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted}: {p} is not a section")
+    node[parts[-1]] = yaml.safe_load(value)
+
+
+def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | None = None) -> T:
+    """Load `cls` from a YAML file (optional) and `key.sub=value` overrides; logs the result once."""
+    data: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {p} does not exist")
+        data = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"config file {p} must hold a mapping")
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key.sub=value")
+        k, v = item.split("=", 1)
+        _set_path(data, k.strip(), v)
+    cfg = from_dict(cls, data, cls.__name__)
+    log.info("config %s: %s", cls.__name__, dataclasses.asdict(cfg))
+    return cfg

@@ -1,0 +1,99 @@
+"""Zenoh key expressions of the system: `d3f/<rig>/<stage>/<id>/<topic>`.
+
+Every key used anywhere is built here, so renaming a topic is a one-line change and a typo cannot create
+a silent second channel.
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "d3f"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def _chunk(name: str, value: str) -> str:
+    if not isinstance(value, str) or not _CHUNK.match(value):
+        raise ValueError(f"{name} {value!r} must be a non-empty key chunk of letters, digits, '_', '-', '.'")
+    return value
+
+
+def key(rig: str, stage: str, ident: str, topic: str) -> str:
+    return "/".join([ROOT, _chunk("rig", rig), _chunk("stage", stage), _chunk("id", ident), _chunk("topic", topic)])
+
+
+def rgbd(rig: str, camera_id: str) -> str:
+    """Colour + depth frames of one camera (RgbdFrame)."""
+    return key(rig, "camera", camera_id, "rgbd")
+
+
+def all_rgbd(rig: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/camera/*/rgbd"
+
+
+def features(rig: str, camera_id: str) -> str:
+    """Feature maps of one camera's frames (FeatureMap)."""
+    return key(rig, "features", camera_id, "map")
+
+
+def all_features(rig: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/features/*/map"
+
+
+def masks(rig: str, camera_id: str) -> str:
+    """Instance masks of one camera's frames (InstanceMasks)."""
+    return key(rig, "masks", camera_id, "instances")
+
+
+def all_masks(rig: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/masks/*/instances"
+
+
+def keypoints(rig: str) -> str:
+    return key(rig, "fusion", "main", "keypoints")
+
+
+def tracks(rig: str) -> str:
+    return key(rig, "tracker", "main", "tracks")
+
+
+def goal(rig: str) -> str:
+    return key(rig, "goal", "main", "goal")
+
+
+def plan(rig: str) -> str:
+    return key(rig, "planner", "main", "plan")
+
+
+def arm_command(rig: str, arm_id: str = "gen3") -> str:
+    return key(rig, "arm", arm_id, "command")
+
+
+def arm_state(rig: str, arm_id: str = "gen3") -> str:
+    return key(rig, "arm", arm_id, "state")
+
+
+def errors(rig: str, service: str) -> str:
+    """Where a service reports malformed input and failures (ErrorReport)."""
+    return key(rig, "errors", service, "error")
+
+
+def all_errors(rig: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/errors/*/error"
+
+
+def heartbeat(rig: str, service: str) -> str:
+    return key(rig, "health", service, "heartbeat")
+
+
+def worker_token(rig: str, pool: str, worker_id: str) -> str:
+    """Liveliness token a pool worker holds while it can take work."""
+    return key(rig, "workers", pool, worker_id)
+
+
+def all_workers(rig: str, pool: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/workers/{_chunk('pool', pool)}/*"
+
+
+def everything(rig: str) -> str:
+    return f"{ROOT}/{_chunk('rig', rig)}/**"

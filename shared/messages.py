@@ -1,0 +1,292 @@
+"""Typed messages carried between D³Fields services.
+
+Every message has a header (`schema` version, `rig`, `seq`, `stamp_ns` = capture time in ns since the Unix
+epoch) and a payload of scalar fields and numpy arrays. Field specifications live next to the class so the
+codec (`shared.codec`) can validate a decoded message before any service sees it.
+
+Frames: `world_to_camera` matrices map world points into the camera frame (x right, y down, z forward,
+OpenCV convention). Intrinsics are 3×3 pinhole matrices in pixels, the centre of pixel column i / row j at
+(u, v) = (i, j).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+
+# Largest array any message may carry (elements) and largest single dimension. A 4K RGB image is 25 M
+# elements; a 1024-channel feature map at 1/10 of 1080p is 22 M.
+MAX_ARRAY_ELEMENTS = 64_000_000
+MAX_DIMENSION = 16_384
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message; `field` names what is wrong."""
+
+    def __init__(self, field_name: str, reason: str):
+        self.field = field_name
+        self.reason = reason
+        super().__init__(f"{field_name}: {reason}")
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """What an array field may hold.
+
+    shape: one entry per axis; an int fixes that axis, None leaves it free (within MAX_DIMENSION).
+    dtypes: allowed numpy dtype names. finite: reject NaN/inf for float arrays.
+    """
+
+    dtypes: tuple[str, ...]
+    shape: tuple[int | None, ...]
+    finite: bool = True
+    optional: bool = False
+
+
+def array_field(spec: ArraySpec, default: Any = dataclasses.MISSING):
+    if spec.optional and default is dataclasses.MISSING:
+        default = None
+    return field(default=default, metadata={"array": spec})
+
+
+FLOATS = ("float32", "float64")
+FEATURE_DTYPES = ("float32", "float16")
+
+
+@dataclass
+class Message:
+    """Header common to every message."""
+
+    TYPE: ClassVar[str] = "message"
+    rig: str = "default"
+    seq: int = 0
+    stamp_ns: int = 0
+
+    def validate(self) -> None:
+        """Cross-field checks beyond what the field specs say; raises MessageError."""
+
+    @classmethod
+    def array_specs(cls) -> dict[str, ArraySpec]:
+        return {f.name: f.metadata["array"] for f in dataclasses.fields(cls) if "array" in f.metadata}
+
+    @classmethod
+    def scalar_fields(cls) -> dict[str, Any]:
+        return {f.name: f.type for f in dataclasses.fields(cls) if "array" not in f.metadata}
+
+
+@dataclass
+class RgbdFrame(Message):
+    """One RGB-D capture.
+
+    color: (H, W, 3) uint8, RGB order. depth: (H, W) float32 metres, or uint16 raw units where
+    `depth_scale_m` gives metres per unit (1e-3 for millimetres); 0 means no depth.
+    intrinsics: (3, 3) pixels. world_to_camera: (4, 4) rigid transform, world → camera.
+    """
+
+    TYPE: ClassVar[str] = "rgbd_frame"
+    camera_id: str = ""
+    color: np.ndarray = array_field(ArraySpec(("uint8",), (None, None, 3)), None)
+    depth: np.ndarray = array_field(ArraySpec(("float32", "uint16"), (None, None)), None)
+    depth_scale_m: float = 1.0
+    intrinsics: np.ndarray = array_field(ArraySpec(FLOATS, (3, 3)), None)
+    world_to_camera: np.ndarray = array_field(ArraySpec(FLOATS, (4, 4)), None)
+
+    def depth_m(self) -> np.ndarray:
+        """Depth in metres as float32 (H, W); 0 where there is none."""
+        if self.depth.dtype == np.uint16:
+            return self.depth.astype(np.float32) * np.float32(self.depth_scale_m)
+        return np.asarray(self.depth, dtype=np.float32)
+
+    def validate(self) -> None:
+        if self.color.shape[:2] != self.depth.shape:
+            raise MessageError("depth", f"shape {self.depth.shape} differs from color {self.color.shape[:2]}")
+        if not (np.isfinite(self.depth_scale_m) and self.depth_scale_m > 0):
+            raise MessageError("depth_scale_m", f"must be positive and finite, got {self.depth_scale_m}")
+        if self.depth.dtype == np.float32 and (self.depth < 0).any():
+            raise MessageError("depth", "negative depth values")
+        _check_rigid("world_to_camera", self.world_to_camera)
+
+
+@dataclass
+class FeatureMap(Message):
+    """Dense descriptors of one image: feats (h, w, C); `scale` = image pixels per map cell."""
+
+    TYPE: ClassVar[str] = "feature_map"
+    camera_id: str = ""
+    frame_seq: int = 0
+    backend: str = ""
+    scale: float = 1.0
+    feats: np.ndarray = array_field(ArraySpec(FEATURE_DTYPES, (None, None, None)), None)
+
+    def validate(self) -> None:
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise MessageError("scale", f"must be positive, got {self.scale}")
+
+
+@dataclass
+class InstanceMasks(Message):
+    """Instance segmentation of one image.
+
+    Either `label_map` (H, W) int32 with 0 = background and k = instance k, or `probs` (M+1, H, W) float with
+    channel 0 = background; `labels`/`scores`/`instance_ids` describe instances 1..M.
+    """
+
+    TYPE: ClassVar[str] = "instance_masks"
+    camera_id: str = ""
+    frame_seq: int = 0
+    backend: str = ""
+    labels: list = field(default_factory=list)
+    label_map: np.ndarray | None = array_field(ArraySpec(("int32", "uint8", "uint16"), (None, None), optional=True))
+    probs: np.ndarray | None = array_field(ArraySpec(FEATURE_DTYPES, (None, None, None), optional=True))
+    scores: np.ndarray = array_field(ArraySpec(("float32",), (None,)), None)
+    instance_ids: np.ndarray = array_field(ArraySpec(("int32",), (None,)), None)
+
+    def validate(self) -> None:
+        if (self.label_map is None) == (self.probs is None):
+            raise MessageError("label_map", "exactly one of label_map and probs must be given")
+        m = len(self.labels)
+        if self.scores.shape != (m,) or self.instance_ids.shape != (m,):
+            raise MessageError("scores", f"scores/instance_ids must have one entry per label ({m})")
+        if self.probs is not None and self.probs.shape[0] != m + 1:
+            raise MessageError("probs", f"expected {m + 1} channels (background + {m}), got {self.probs.shape[0]}")
+
+
+@dataclass
+class KeypointSet(Message):
+    """Keypoints in the world frame: points (N, 3) metres, instance (N,) instance index, optional feats (N, C)."""
+
+    TYPE: ClassVar[str] = "keypoint_set"
+    labels: list = field(default_factory=list)
+    points: np.ndarray = array_field(ArraySpec(FLOATS, (None, 3)), None)
+    instance: np.ndarray = array_field(ArraySpec(("int32",), (None,)), None)
+    feats: np.ndarray | None = array_field(ArraySpec(FEATURE_DTYPES, (None, None), optional=True))
+
+    def validate(self) -> None:
+        n = self.points.shape[0]
+        if self.instance.shape != (n,):
+            raise MessageError("instance", f"expected ({n},), got {self.instance.shape}")
+        if self.feats is not None and self.feats.shape[0] != n:
+            raise MessageError("feats", f"expected {n} rows, got {self.feats.shape[0]}")
+
+
+@dataclass
+class Track(Message):
+    """Tracked keypoints: points (N, 3) world metres now; per-instance world poses (M, 4, 4) relative to start."""
+
+    TYPE: ClassVar[str] = "track"
+    source_seq: int = 0
+    loss: float = 0.0
+    points: np.ndarray = array_field(ArraySpec(FLOATS, (None, 3)), None)
+    instance: np.ndarray = array_field(ArraySpec(("int32",), (None,)), None)
+    transforms: np.ndarray = array_field(ArraySpec(FLOATS, (None, 4, 4)), None)
+
+    def validate(self) -> None:
+        if self.instance.shape != (self.points.shape[0],):
+            raise MessageError("instance", "one instance index per point required")
+
+
+@dataclass
+class Goal(Message):
+    """A goal image seen from a reference camera with approximate intrinsics and world→camera extrinsics."""
+
+    TYPE: ClassVar[str] = "goal"
+    camera_id: str = "reference"
+    labels: list = field(default_factory=list)
+    image: np.ndarray = array_field(ArraySpec(("uint8",), (None, None, 3)), None)
+    intrinsics: np.ndarray = array_field(ArraySpec(FLOATS, (3, 3)), None)
+    world_to_camera: np.ndarray = array_field(ArraySpec(FLOATS, (4, 4)), None)
+
+    def validate(self) -> None:
+        _check_rigid("world_to_camera", self.world_to_camera)
+
+
+@dataclass
+class Plan(Message):
+    """An action sequence: actions (T, A) in the units `action_type` names; predicted cost of the plan."""
+
+    TYPE: ClassVar[str] = "plan"
+    action_type: str = ""
+    cost: float = 0.0
+    actions: np.ndarray = array_field(ArraySpec(FLOATS, (None, None)), None)
+    predicted_points: np.ndarray | None = array_field(ArraySpec(FLOATS, (None, None, 3), optional=True))
+
+
+ARM_COMMAND_KINDS = ("joint_position", "cartesian_pose", "gripper", "stop", "estop", "clear_estop")
+
+
+@dataclass
+class ArmCommand(Message):
+    """A command to the arm. joint_positions (7,) rad; pose (4, 4) tool flange in the arm base frame;
+    gripper_opening_m metres between the fingers; max_velocity_scale in (0, 1]."""
+
+    TYPE: ClassVar[str] = "arm_command"
+    arm_id: str = "gen3"
+    kind: str = "stop"
+    gripper_opening_m: float = 0.0
+    max_velocity_scale: float = 1.0
+    joint_positions: np.ndarray | None = array_field(ArraySpec(("float64",), (7,), optional=True))
+    pose: np.ndarray | None = array_field(ArraySpec(("float64",), (4, 4), optional=True))
+
+    def validate(self) -> None:
+        if self.kind not in ARM_COMMAND_KINDS:
+            raise MessageError("kind", f"unknown arm command kind {self.kind!r}; one of {ARM_COMMAND_KINDS}")
+        if self.kind == "joint_position" and self.joint_positions is None:
+            raise MessageError("joint_positions", "required for a joint_position command")
+        if self.kind == "cartesian_pose" and self.pose is None:
+            raise MessageError("pose", "required for a cartesian_pose command")
+        if not (0.0 < self.max_velocity_scale <= 1.0):
+            raise MessageError("max_velocity_scale", f"must be in (0, 1], got {self.max_velocity_scale}")
+
+
+@dataclass
+class ArmState(Message):
+    """Measured arm state: joint positions (7,) rad, velocities (7,) rad/s, flange pose (4, 4) in base frame."""
+
+    TYPE: ClassVar[str] = "arm_state"
+    arm_id: str = "gen3"
+    mode: str = "idle"
+    estop: bool = False
+    gripper_opening_m: float = 0.0
+    joint_positions: np.ndarray = array_field(ArraySpec(("float64",), (7,)), None)
+    joint_velocities: np.ndarray = array_field(ArraySpec(("float64",), (7,)), None)
+    flange_pose: np.ndarray = array_field(ArraySpec(("float64",), (4, 4)), None)
+
+
+@dataclass
+class ErrorReport(Message):
+    """A problem a service met: `source` service, `key` it happened on, human-readable `message`."""
+
+    TYPE: ClassVar[str] = "error"
+    source: str = ""
+    key: str = ""
+    message: str = ""
+
+
+@dataclass
+class Heartbeat(Message):
+    """Periodic liveness and status of a service."""
+
+    TYPE: ClassVar[str] = "heartbeat"
+    service: str = ""
+    status: str = "ok"
+    uptime_s: float = 0.0
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.TYPE: cls
+    for cls in (RgbdFrame, FeatureMap, InstanceMasks, KeypointSet, Track, Goal, Plan, ArmCommand, ArmState,
+                ErrorReport, Heartbeat)
+}
+
+
+def _check_rigid(name: str, mat: np.ndarray) -> None:
+    rot = mat[:3, :3]
+    if not np.allclose(mat[3], [0, 0, 0, 1], atol=1e-6):
+        raise MessageError(name, "last row must be [0, 0, 0, 1]")
+    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+        raise MessageError(name, "rotation part is not orthonormal with determinant +1")
