@@ -1,0 +1,204 @@
+"""Benchmarks: figures of the project's paths and ratios against baselines run in the same process.
+
+Peak memory of a step is the rise of the process's resident high-water mark (VmHWM, reset through
+/proc/self/clear_refs) above its resident size before the step.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from shared.core.fusion import DescriptorField, View
+
+log = logging.getLogger(__name__)
+
+
+# -- memory ------------------------------------------------------------------------------------------------
+def _status_kb(field_name: str) -> int | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def measure(fn, repeats: int = 3):
+    """Run fn `repeats` times: (best seconds, peak extra resident MiB of one run or None, last result)."""
+    best, peak, result = float("inf"), None, None
+    for _ in range(repeats):
+        result = None
+        gc.collect()
+        reset = False
+        try:
+            Path("/proc/self/clear_refs").write_text("5")
+            reset = True
+        except OSError:
+            pass
+        before = _status_kb("VmRSS")
+        t0 = time.perf_counter()
+        result = fn()
+        best = min(best, time.perf_counter() - t0)
+        hwm = _status_kb("VmHWM")
+        if reset and before is not None and hwm is not None:
+            extra = max(0, hwm - before) / 1024
+            peak = extra if peak is None else max(peak, extra)
+    return best, peak, result
+
+
+# -- the original's way of evaluating features ---------------------------------------------------------------
+def baseline_fused_features(points: torch.Tensor, views: list[View], feats_chw: list[torch.Tensor],
+                            mu: float = 0.02, delta: float = 1e-6):
+    """Eq. 3–7 as the original evaluates them: per view, `grid_sample` on a (1, C, h, w) fp32 map with
+    align_corners=True, every view's (N, C) result stacked before the weighted sum. Returns dist, valid,
+    feats (N, C)."""
+    dists, vis, wts, sampled = [], [], [], []
+    for view, fmap in zip(views, feats_chw):
+        w2c = torch.as_tensor(view.world_to_camera, dtype=torch.float32)
+        k = torch.as_tensor(view.intrinsics, dtype=torch.float32)
+        cam = points @ w2c[:3, :3].T + w2c[:3, 3]
+        z = cam[:, 2]
+        uvw = cam @ k.T
+        u = uvw[:, 0] / z
+        v = uvw[:, 1] / z
+        hgt, wid = view.depth_m.shape
+        inside = (z > 1e-9) & (u >= 0) & (u <= wid - 1) & (v >= 0) & (v <= hgt - 1)
+        grid = torch.stack([u / (wid - 1) * 2 - 1, v / (hgt - 1) * 2 - 1], dim=-1)
+        grid = torch.where(inside[:, None], grid, torch.zeros_like(grid))[None, None]
+        depth = torch.as_tensor(view.depth_m, dtype=torch.float32)[None, None]
+        r = F.grid_sample(depth, grid, mode="nearest", align_corners=True)[0, 0, 0]
+        d = r - z
+        ok = inside & (r > 0) & (d > -mu)
+        dists.append(d.clamp(-mu, mu))
+        vis.append(ok.float())
+        wts.append(torch.exp(torch.clamp(mu - d.abs(), max=0) / mu))
+        sampled.append(F.grid_sample(fmap[None], grid, mode="bilinear", align_corners=True)[0, :, 0].T)
+    vis_t = torch.stack(vis)
+    denom = delta + vis_t.sum(0)
+    dist = (torch.stack(dists) * vis_t).sum(0) / denom
+    stacked = torch.stack(sampled)  # (K, N, C): the intermediate the project's path avoids
+    feats = (stacked * (vis_t * torch.stack(wts))[..., None]).sum(0) / denom[:, None]
+    return dist, vis_t.sum(0) > 0, feats
+
+
+# -- scenes --------------------------------------------------------------------------------------------------
+def bench_scene(seed: int = 0):
+    from shared.core.synth import SynthScene
+
+    scene = SynthScene.random(seed, 3)
+    views, segs = scene.views()
+    return scene, views, segs
+
+
+def query_points(views: list[View], n: int, seed: int = 0) -> torch.Tensor:
+    """n points near observed surfaces (surface samples plus up to ±3 cm noise), world metres."""
+    from shared.workflows import surface_points
+
+    rng = np.random.default_rng(seed)
+    surf = surface_points(views, stride=2)
+    pts = surf[rng.choice(len(surf), n)] + rng.uniform(-0.03, 0.03, (n, 3)).astype(np.float32)
+    return torch.from_numpy(pts.astype(np.float32))
+
+
+def bench_fusion(quick: bool = False) -> dict:
+    torch.manual_seed(0)
+    _, views, segs = bench_scene()
+    pts = query_points(views, 60_000)
+    repeats = 1 if quick else 3
+    out = {"views": len(views), "image": list(views[0].depth_m.shape), "points_per_call": int(pts.shape[0]),
+           "threads": torch.get_num_threads(), "cases": []}
+    for channels in (384, 1024):
+        h, w = 48, 64  # 1/10 of 480 × 640, as the original
+        maps_hwc = [torch.randn(h, w, channels) for _ in views]
+        maps_chw = [m.permute(2, 0, 1).contiguous() for m in maps_hwc]
+        field = DescriptorField(views)
+        field.add_layer("feats", maps_hwc)
+        with torch.no_grad():
+            t_base, m_base, (bd, bv, bf) = measure(lambda: baseline_fused_features(pts, views, maps_chw), repeats)
+            t_fast, m_fast, s = measure(lambda: field.evaluate(pts, layers=("feats",)), repeats)
+        diff_f = float((s.layers["feats"] - bf).abs().max())
+        diff_d = float((s.dist - bd).abs().max())
+        same_valid = bool((s.valid == bv).all())
+        case = {"channels": channels, "baseline_points_per_s": pts.shape[0] / t_base,
+                "project_points_per_s": pts.shape[0] / t_fast, "speedup": t_base / t_fast,
+                "baseline_peak_mib": m_base, "project_peak_mib": m_fast,
+                "memory_ratio": (m_fast / m_base) if (m_base and m_fast is not None) else None,
+                "max_abs_diff_feats": diff_f, "max_abs_diff_dist": diff_d, "same_valid": same_valid}
+        for dtype in (torch.float16, torch.bfloat16):
+            f16 = DescriptorField(views)
+            f16.add_layer("feats", maps_hwc, dtype=dtype)
+            with torch.no_grad():
+                t16, _, s16 = measure(lambda: f16.evaluate(pts, layers=("feats",)), repeats)
+            case[f"project_{str(dtype).split('.')[-1]}_points_per_s"] = pts.shape[0] / t16
+            case[f"max_abs_diff_{str(dtype).split('.')[-1]}"] = float((s16.layers["feats"].float() - bf).abs().max())
+        out["cases"].append(case)
+        del field, maps_hwc, maps_chw, bf, s
+        gc.collect()
+    # Distance + masks only (what keypoint search evaluates most).
+    from shared.workflows import masks_from_segmentation
+
+    masks, _ = masks_from_segmentation(segs)
+    field = DescriptorField(views)
+    field.add_layer("masks", masks)
+    with torch.no_grad():
+        t_dm, _, _ = measure(lambda: field.evaluate(pts, layers=("masks",)), repeats)
+    out["distance_and_masks_points_per_s"] = pts.shape[0] / t_dm
+    out["keypoints"] = bench_keypoints(views, segs, repeats)
+    return out
+
+
+def bench_keypoints(views, segs, repeats: int = 3) -> dict:
+    from shared.core.keypoints import extract_keypoints
+    from shared.workflows import masks_from_segmentation
+
+    masks, num = masks_from_segmentation(segs)
+    field = DescriptorField(views)
+    bounds = np.array([[-0.4, 0.4], [-0.35, 0.35], [0.0, 0.2]])  # 0.8 × 0.7 × 0.2 m
+    with torch.no_grad():
+        t, _, res = measure(lambda: extract_keypoints(field, bounds, 100, masks=masks, feature_layer="color"),
+                            repeats)
+    dense = int(np.prod(np.round((bounds[:, 1] - bounds[:, 0]) / 0.001)))
+    return {"instances": num, "per_instance": [int((res.instance == i).sum()) for i in range(1, num + 1)],
+            "seconds": t, "evaluated_points": res.evaluated_points, "dense_1mm_grid_points": dense,
+            "evaluation_ratio": dense / max(res.evaluated_points, 1)}
+
+
+def run(suite: str, quick: bool = False) -> dict:
+    results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
+                           "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
+    if suite in ("fusion", "all"):
+        results["fusion"] = bench_fusion(quick)
+    return results
+
+
+def print_results(results: dict) -> None:
+    m = results["machine"]
+    print(f"machine: {m['cpu']}, {m['threads']} threads, torch {m['torch']}")
+    fu = results.get("fusion")
+    if fu:
+        print(f"\nfusion: {fu['views']} views of {fu['image'][0]}×{fu['image'][1]}, "
+              f"{fu['points_per_call']} points per call, feature maps 48×64 (1/10)")
+        print(f"{'C':>6} {'baseline pts/s':>15} {'project pts/s':>14} {'speedup':>8} {'fp16 pts/s':>11} "
+              f"{'bf16 pts/s':>11} {'base MiB':>9} {'proj MiB':>9} {'mem ratio':>9} {'max |Δf|':>9}")
+        for c in fu["cases"]:
+            mr = f"{c['memory_ratio']:.3f}" if c["memory_ratio"] is not None else "n/a"
+            bm = f"{c['baseline_peak_mib']:.0f}" if c["baseline_peak_mib"] is not None else "n/a"
+            pm = f"{c['project_peak_mib']:.0f}" if c["project_peak_mib"] is not None else "n/a"
+            print(f"{c['channels']:>6} {c['baseline_points_per_s']:>15,.0f} {c['project_points_per_s']:>14,.0f} "
+                  f"{c['speedup']:>7.1f}× {c['project_float16_points_per_s']:>11,.0f} "
+                  f"{c['project_bfloat16_points_per_s']:>11,.0f} {bm:>9} {pm:>9} {mr:>9} "
+                  f"{c['max_abs_diff_feats']:>9.1e}")
+        print(f"distance + masks: {fu['distance_and_masks_points_per_s']:,.0f} points/s")
+        k = fu["keypoints"]
+        print(f"keypoints: {k['per_instance']} per instance for {k['instances']} instances in {k['seconds']:.3f} s, "
+              f"{k['evaluated_points']:,} field evaluations vs {k['dense_1mm_grid_points']:,} for a dense 1 mm grid "
+              f"({k['evaluation_ratio']:.0f}× fewer)")

@@ -1,0 +1,105 @@
+"""`d3f`: the command line of the project (one subcommand per job)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from shared.core.fusion import DEFAULT_MU_M
+
+
+def _add_frame_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder in the D³Fields layout (camera_<i>/...)")
+    p.add_argument("--time", type=int, required=True, help="time index t of the frame files <t>.png")
+    p.add_argument("--mu", type=float, default=DEFAULT_MU_M, help="truncation μ in metres (default 0.02)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="d3f", description="D³Fields: dynamic 3D descriptor fields")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("query", help="evaluate the fused field of one frame at given world points")
+    _add_frame_args(p)
+    p.add_argument("--points", required=True, help=".npy file with (N, 3) world points in metres")
+    p.add_argument("--out", required=True, help="output .npz with dist (N,), valid (N,) [, feats (N, C)]")
+    p.add_argument("--features", choices=["rgb"], default=None, help="also fuse these features")
+
+    p = sub.add_parser("keypoints", help="per-instance surface keypoints inside a box")
+    _add_frame_args(p)
+    p.add_argument("--bounds", type=float, nargs=6, required=True, metavar=("X0", "X1", "Y0", "Y1", "Z0", "Z1"))
+    p.add_argument("--per-instance", type=int, default=100)
+    p.add_argument("--out", required=True, help="output .npz with points (n, 3), instance (n,), feats (n, 3)")
+
+    p = sub.add_parser("mesh", help="marching-cubes mesh of the fused distance, as PLY")
+    _add_frame_args(p)
+    p.add_argument("--bounds", type=float, nargs=6, required=True, metavar=("X0", "X1", "Y0", "Y1", "Z0", "Z1"))
+    p.add_argument("--voxel", type=float, default=0.004, help="grid spacing in metres")
+    p.add_argument("--color", choices=["instance", "color"], default="instance")
+    p.add_argument("--out", required=True)
+
+    p = sub.add_parser("synth", help="write a synthetic 4-camera tabletop scene in the D³Fields layout")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--objects", type=int, default=3)
+
+    p = sub.add_parser("demo", help="the whole pipeline on the built-in scene")
+    p.add_argument("--out", default="outputs/demo")
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
+    p.add_argument("suite", choices=["fusion", "all"])
+    p.add_argument("--json", action="store_true", help="print results as JSON")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from shared import workflows
+    from shared.core.datasets import DatasetError
+
+    try:
+        if args.command == "query":
+            out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)
+            print(f"{args.out}: {len(out['dist'])} points, {int(out['valid'].sum())} valid")
+        elif args.command == "keypoints":
+            res = workflows.keypoints(args.data, args.time, args.bounds, args.per_instance, args.out, args.mu)
+            counts = {int(k): int((res.instance == k).sum()) for k in res.candidates_per_instance}
+            print(f"{args.out}: {len(res.points)} keypoints, per instance {counts}")
+        elif args.command == "mesh":
+            verts, faces = workflows.mesh(args.data, args.time, args.bounds, args.out, args.voxel, args.color,
+                                          args.mu)
+            print(f"{args.out}: {len(verts)} vertices, {len(faces)} faces")
+        elif args.command == "synth":
+            from shared.core.synth import SynthScene
+
+            scene = SynthScene.random(args.seed, args.objects)
+            scene.write(args.out)
+            print(f"{args.out}: {len(scene.cameras)} cameras, {scene.num_instances} objects, "
+                  f"ground truth in {args.out}/scene.json")
+        elif args.command == "demo":
+            res = workflows.demo(args.out, args.seed)
+            print("demo outputs:")
+            for k, v in res.items():
+                print(f"  {k}: {v}")
+        elif args.command == "bench":
+            from shared import bench
+
+            results = bench.run(args.suite, quick=args.quick)
+            if args.json:
+                print(json.dumps(results, indent=1))
+            else:
+                bench.print_results(results)
+    except (DatasetError, ValueError, FileNotFoundError) as exc:
+        print(f"d3f {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

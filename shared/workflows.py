@@ -1,0 +1,150 @@
+"""End-to-end jobs behind the command line: load a dataset frame, fuse it, query, keypoints, mesh, demo."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.core.datasets import DatasetError, load_d3fields_frame
+from shared.core.fusion import DEFAULT_MU_M, DescriptorField, View, labels_to_probs
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LoadedFrame:
+    views: list[View]
+    field: DescriptorField
+    masks: list[np.ndarray] | None  # per-view probabilities (H, W, M+1)
+    num_instances: int
+
+
+def masks_from_segmentation(segs: list[np.ndarray]) -> tuple[list[np.ndarray], int]:
+    """Per-view instance-id maps (0 = background) → per-view one-hot probabilities over a shared id range."""
+    num = int(max(int(s.max()) for s in segs))
+    return [labels_to_probs(s, num) for s in segs], num
+
+
+def load_frame(data: str | Path, time_index: int, mu: float = DEFAULT_MU_M, need_masks: bool = False,
+               device: str = "cpu") -> LoadedFrame:
+    """Views of time `time_index` of a D³Fields-layout dataset, fused; masks from `camera_<i>/seg/` when
+    present (the simulator's ground-truth segmentation)."""
+    views, segs = load_d3fields_frame(data, time_index, with_seg=True)
+    field = DescriptorField(views, mu=mu, device=device)
+    masks, num = None, 0
+    if all(s is not None for s in segs):
+        masks, num = masks_from_segmentation(segs)
+        field.add_layer("masks", masks)
+    elif need_masks:
+        raise DatasetError(f"{data}: no camera_<i>/seg/{time_index}.png instance maps; the instance mask "
+                           f"backends that produce them from images come with the perception service")
+    return LoadedFrame(views, field, masks, num)
+
+
+def parse_bounds(values) -> np.ndarray:
+    b = np.asarray(values, dtype=np.float64)
+    if b.shape != (6,):
+        raise ValueError("bounds must be six numbers: X0 X1 Y0 Y1 Z0 Z1 (metres, world frame)")
+    b = b.reshape(3, 2)
+    if not (b[:, 1] > b[:, 0]).all():
+        raise ValueError(f"bounds must satisfy X0 < X1, Y0 < Y1, Z0 < Z1; got {values}")
+    return b
+
+
+def query(data, time_index: int, points_path, out_path, mu: float = DEFAULT_MU_M, features: str | None = None):
+    frame = load_frame(data, time_index, mu)
+    pts = np.load(points_path, allow_pickle=False)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.dtype.kind != "f":
+        raise ValueError(f"{points_path}: expected an (N, 3) float array, got {pts.dtype} {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{points_path}: contains NaN or inf")
+    layers = ()
+    if features == "rgb":
+        layers = ("color",)
+    elif features is not None:
+        raise ValueError(f"unknown features {features!r}; available until the feature service: rgb")
+    s = frame.field.evaluate(torch.from_numpy(pts.astype(np.float32)), layers=layers)
+    out = {"dist": s.dist.numpy(), "valid": s.valid.numpy()}
+    if layers:
+        out["feats"] = s.layers["color"].numpy()
+    np.savez(out_path, **out)
+    return out
+
+
+def keypoints(data, time_index: int, bounds, per_instance: int = 100, out_path=None, mu: float = DEFAULT_MU_M):
+    from shared.core.keypoints import extract_keypoints
+
+    frame = load_frame(data, time_index, mu, need_masks=True)
+    res = extract_keypoints(frame.field, parse_bounds(bounds), per_instance=per_instance, masks=frame.masks,
+                            feature_layer="color")
+    if out_path is not None:
+        np.savez(out_path, points=res.points, instance=res.instance, feats=res.feats)
+    return res
+
+
+def mesh(data, time_index: int, bounds, out_path, voxel_m: float = 0.004, color_mode: str = "instance",
+         mu: float = DEFAULT_MU_M):
+    from shared.core.mesh import extract_mesh, vertex_colors, write_ply
+
+    frame = load_frame(data, time_index, mu, need_masks=color_mode == "instance")
+    verts, faces = extract_mesh(frame.field, parse_bounds(bounds), voxel_m)
+    cols = vertex_colors(frame.field, verts, color_mode) if len(verts) else None
+    write_ply(out_path, verts, faces, cols)
+    return verts, faces
+
+
+def surface_points(views: list[View], stride: int = 2) -> np.ndarray:
+    """World points (N, 3) of every `stride`-th depth pixel of every view (camera→world by inverse extrinsics)."""
+    pts = []
+    for v in views:
+        d = v.depth_m[::stride, ::stride]
+        rows, cols = np.nonzero(d > 0)
+        z = d[rows, cols]
+        k = v.intrinsics
+        x = (cols * stride - k[0, 2]) / k[0, 0] * z
+        y = (rows * stride - k[1, 2]) / k[1, 1] * z
+        c2w = np.linalg.inv(v.world_to_camera)
+        pts.append(np.stack([x, y, z], 1) @ c2w[:3, :3].T + c2w[:3, 3])
+    return np.concatenate(pts).astype(np.float32)
+
+
+def demo(out_dir: str | Path, seed: int = 0, num_objects: int = 3) -> dict:
+    """Synthetic 4-view scene → fused field, keypoints, meshes and a rerun recording under out_dir."""
+    from shared.core.keypoints import extract_keypoints
+    from shared.core.mesh import extract_mesh, instance_colors, vertex_colors, write_ply
+    from shared.core.synth import SynthScene
+    from shared.viz import write_recording
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    scene = SynthScene.random(seed, num_objects)
+    scene.write(out / "scene")
+    log.info("synthetic scene with %d objects written to %s", num_objects, out / "scene")
+    frame = load_frame(out / "scene", 0, need_masks=True)
+    bounds = np.array([[-0.4, 0.4], [-0.35, 0.35], [0.0, 0.2]])
+    kp = extract_keypoints(frame.field, bounds, per_instance=100, masks=frame.masks, feature_layer="color")
+    np.savez(out / "keypoints.npz", points=kp.points, instance=kp.instance, feats=kp.feats)
+    err = np.abs(scene.sdf(kp.points))
+    log.info("keypoints: %d (%s per instance), median |true sdf| %.2f mm", len(kp.points),
+             np.bincount(kp.instance)[1:].tolist(), float(np.median(err)) * 1000)
+    verts, faces = extract_mesh(frame.field, [[-0.45, 0.45], [-0.4, 0.4], [-0.02, 0.2]], 0.004)
+    write_ply(out / "mesh_instance.ply", verts, faces, vertex_colors(frame.field, verts, "instance"))
+    write_ply(out / "mesh_color.ply", verts, faces, vertex_colors(frame.field, verts, "color"))
+    pts = surface_points(frame.views, stride=3)
+    s = frame.field.evaluate(pts, layers=("masks", "color"))
+    ok = s.valid.numpy()
+    pts, probs, rgb = pts[ok], s.layers["masks"].numpy()[ok], s.layers["color"].numpy()[ok]
+    rrd = write_recording(out / "demo.rrd", frame.views,
+                          {"points_by_instance": (pts, instance_colors(probs.argmax(1))),
+                           "points_by_color": (pts, (np.clip(rgb, 0, 1) * 255).astype(np.uint8))},
+                          keypoints=(kp.points, kp.instance))
+    result = {"scene": out / "scene", "keypoints": out / "keypoints.npz", "mesh_instance": out / "mesh_instance.ply",
+              "mesh_color": out / "mesh_color.ply", "recording": rrd, "seconds": time.perf_counter() - t0,
+              "median_keypoint_sdf_mm": float(np.median(err)) * 1000, "mesh_vertices": len(verts)}
+    return result
