@@ -134,8 +134,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
     if body_start > len(view):
         raise MessageError("header", f"truncated: header needs {header_len} bytes, {len(view) - _PREFIX.size} present")
     try:
-        header = msgpack.unpackb(view[_PREFIX.size:body_start], raw=False, strict_map_key=True,
-                                 max_buffer_size=MAX_HEADER_BYTES)
+        header = msgpack.unpackb(view[_PREFIX.size:body_start], raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated exception types
         raise MessageError("header", f"not valid msgpack ({type(exc).__name__}: {exc})") from None
     if not isinstance(header, dict):

@@ -189,27 +189,27 @@ class DescriptorField:
         return dist, valid, out, details
 
     def _sample_layer(self, layer: _Layer, u, v, coef) -> torch.Tensor:
-        hh = self._img_hw[:, 0, None]
-        ww = self._img_hw[:, 1, None]
+        """Bilinear samples of `layer` at image coordinates u, v (K, n), weighted per view by coef (K, n) and
+        summed over views: (n, C)."""
         mh = layer.sizes[:, 0, None]
         mw = layer.sizes[:, 1, None]
-        x = u * ((mw - 1) / (ww - 1))
-        y = v * ((mh - 1) / (hh - 1))
+        x = u * ((mw - 1) / (self._img_hw[:, 1, None] - 1))
+        y = v * ((mh - 1) / (self._img_hw[:, 0, None] - 1))
+        # x0 ≤ w − 2 keeps the right/bottom neighbours inside the map; a 1-wide map repeats its column.
         x0 = torch.minimum(torch.floor(x), (mw - 2).clamp(min=0))
         y0 = torch.minimum(torch.floor(y), (mh - 2).clamp(min=0))
         fx = (x - x0).clamp(0, 1)
         fy = (y - y0).clamp(0, 1)
-        x1 = torch.minimum(x0 + 1, mw - 1)
-        y1 = torch.minimum(y0 + 1, mh - 1)
-        base = layer.offsets[:, None]
-        mwl = mw.long()
-        x0l, x1l, y0l, y1l = x0.long(), x1.long(), y0.long(), y1.long()
-        idx = torch.stack([base + y0l * mwl + x0l, base + y0l * mwl + x1l,
-                           base + y1l * mwl + x0l, base + y1l * mwl + x1l], dim=-1)  # (K, n, 4)
-        wts = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1) * coef[..., None]
+        step_x = (mw > 1).long()
+        step_y = (mh > 1).long() * mw.long()
+        i00 = layer.offsets[:, None] + y0.long() * mw.long() + x0.long()
+        idx = torch.stack([i00, i00 + step_x, i00 + step_y, i00 + step_y + step_x], dim=-1)  # (K, n, 4)
+        gx = fx * coef
+        hx = coef - gx
+        wts = torch.stack([hx * (1 - fy), gx * (1 - fy), hx * fy, gx * fy], dim=-1)
         n = u.shape[1]
-        idx = idx.permute(1, 0, 2).reshape(n, -1)
-        wts = wts.permute(1, 0, 2).reshape(n, -1).to(layer.table.dtype)
+        idx = idx.transpose(0, 1).reshape(n, -1)
+        wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
         return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
 
     def evaluate(self, points, layers: Sequence[str] = (), details: bool = False) -> FieldSample:
@@ -253,10 +253,12 @@ class DescriptorField:
     def snap_to_surface(self, points) -> tuple[torch.Tensor, torch.Tensor]:
         """Move each point (N, 3) along the ray of the valid view that sees it nearest a surface onto that
         view's depth there: x' = c_i + (x − c_i) · r'_i / r_i, c_i the camera centre. Returns the moved
-        points (N, 3) and a mask (N,) of points some view could snap (others are returned unchanged)."""
+        points (N, 3), a mask (N,) of points some view could snap (others are returned unchanged) and the
+        index (N,) of the view used."""
         pts = torch.as_tensor(points).to(self.device, torch.float32)
         out = pts.clone()
         ok_all = torch.zeros(pts.shape[0], dtype=torch.bool, device=self.device)
+        view_all = torch.zeros(pts.shape[0], dtype=torch.long, device=self.device)
         centres = -torch.einsum("kji,kj->ki", self._rot, self._trans)  # camera centres in world, (K, 3)
         step = max(1, self.chunk_points)
         for s in range(0, pts.shape[0], step):
@@ -276,7 +278,22 @@ class DescriptorField:
             moved = c + (p - c) * ratio[:, None]
             out[s:s + step] = torch.where(ok[:, None], moved, p)
             ok_all[s:s + step] = ok
-        return out, ok_all
+            view_all[s:s + step] = best
+        return out, ok_all, view_all
+
+    def sample_in_view(self, name: str, points, view_index) -> torch.Tensor:
+        """Layer `name` of one view per point, bilinear at the point's projection: points (N, 3) world metres,
+        view_index (N,) → (N, C); zeros where the point does not project into that view."""
+        pts = torch.as_tensor(points).to(self.device, torch.float32)
+        views = torch.as_tensor(view_index, dtype=torch.long, device=self.device)
+        layer = self._layers[name]
+        out = torch.empty(pts.shape[0], layer.table.shape[1], dtype=layer.table.dtype, device=self.device)
+        step = max(1, self.chunk_points)
+        for s in range(0, pts.shape[0], step):
+            _, u, v, inside = self._project(pts[s:s + step])
+            coef = F.one_hot(views[s:s + step], self.num_views).T.to(u.dtype) * inside.to(u.dtype)
+            out[s:s + step] = self._sample_layer(layer, u, v, coef)
+        return out
 
     def distance(self, points) -> tuple[torch.Tensor, torch.Tensor]:
         s = self.evaluate(points)

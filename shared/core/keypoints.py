@@ -21,6 +21,9 @@ import torch
 from shared.core.fusion import DescriptorField
 
 MASK_LAYER = "masks"
+# A cell is split when some camera sees a surface within dist_thresh + COARSE_MARGIN × cell size of its
+# centre. It must stay below μ / coarse step − 1 so that free space (nearest distance μ) is pruned.
+COARSE_MARGIN = 1.5
 
 
 @dataclass
@@ -113,31 +116,41 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
             name = f"_masks_dilated_{level}"
             if name not in field.layer_names:
                 _dilated_mask_layer(field, masks, step, name)
-            s = field.evaluate(pts, layers=(name,))
+            s = field.evaluate(pts, details=True)
             evaluated += pts.shape[0]
-            probs = s.layers[name][:, wanted_t]
-            keep = s.valid & (s.dist.abs() < dist_thresh_m + 1.0 * step) & (probs.max(1).values > 0.05)
-            parents = pts[keep]
+            # The fused d of a cell centre can differ from its children's by much more than the cell size
+            # (at depth edges and grazing views); the nearest single-view distance is far steadier.
+            near = s.valid & (s.closest_view_dist < dist_thresh_m + COARSE_MARGIN * step)
+            pts = pts[near]
+            probs = field.evaluate(pts, layers=(name,)).layers[name][:, wanted_t]
+            parents = pts[probs.max(1).values > 0.05]
             child = step / 4
             pts = (parents[:, None, :] + _CHILD_OFFSETS[None] * child).reshape(-1, 3)
             lo = torch.tensor(b[:, 0], dtype=torch.float32)
             hi = torch.tensor(b[:, 1], dtype=torch.float32)
             pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
         else:
-            s = field.evaluate(pts, layers=(MASK_LAYER,), details=True)
+            s = field.evaluate(pts, details=True)
             evaluated += pts.shape[0]
-            probs = s.layers[MASK_LAYER].float()
-            best = probs.argmax(1)
             # Some camera must see the point near a surface: near edges, a point just outside an object can be
             # in front of the surface in one view and behind it in another, and the two average to d ≈ 0.
-            ok = s.valid & (s.dist.abs() < dist_thresh_m) & (s.closest_view_dist < dist_thresh_m)
+            pts = pts[s.valid & (s.dist.abs() < dist_thresh_m) & (s.closest_view_dist < dist_thresh_m)]
+            probs = field.evaluate(pts, layers=(MASK_LAYER,)).layers[MASK_LAYER].float()
+            best = probs.argmax(1)
     all_pts, all_inst, candidates = [], [], {}
     for inst in wanted:
-        sel = ok & (best == inst) & (probs[:, inst] > prob_thresh)
+        sel = (best == inst) & (probs[:, inst] > prob_thresh)
         cand = pts[sel]
-        candidates[inst] = int(cand.shape[0])
         if snap and cand.shape[0]:
-            cand, _ = field.snap_to_surface(cand)
+            cand, _, view = field.snap_to_surface(cand)
+            # Snapping moves points across mask edges, and near contacts the fused probability can be carried
+            # by views in which the point is hidden behind the object: both the fused masks at the snapped
+            # point and the camera that sees it on its surface must still name the instance.
+            own = field.sample_in_view(MASK_LAYER, cand, view).float()
+            fused = field.evaluate(cand, layers=(MASK_LAYER,)).layers[MASK_LAYER].float()
+            cand = cand[(own.argmax(1) == inst) & (own[:, inst] > 0.5)
+                        & (fused.argmax(1) == inst) & (fused[:, inst] > prob_thresh)]
+        candidates[inst] = int(cand.shape[0])
         chosen = cand[farthest_point_sampling(cand, per_instance)]
         all_pts.append(chosen)
         all_inst.append(torch.full((chosen.shape[0],), inst, dtype=torch.int32))

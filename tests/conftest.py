@@ -1,0 +1,39 @@
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SEVEN_SCENES = DATA_ROOT / "7scenes"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def synth_scene():
+    from shared.core.synth import SynthScene
+
+    scene = SynthScene.random(seed=3, num_objects=3)
+    views, segs = scene.views()
+    return scene, views, segs
+
+
+@pytest.fixture
+def seven_scenes():
+    if not SEVEN_SCENES.is_dir():
+        pytest.skip(f"real data folder {SEVEN_SCENES} is absent")
+    return SEVEN_SCENES
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
+
+
+os.environ.setdefault("MUJOCO_GL", "egl")

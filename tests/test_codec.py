@@ -1,0 +1,223 @@
+import msgpack
+import numpy as np
+import pytest
+
+from shared import codec
+from shared.messages import (MESSAGE_TYPES, ArmCommand, ArmState, ErrorReport, FeatureMap, Goal, Heartbeat,
+                             InstanceMasks, KeypointSet, MessageError, Plan, RgbdFrame, Track)
+
+
+def _pose():
+    t = np.eye(4)
+    t[:3, 3] = [0.1, -0.2, 0.7]
+    return t
+
+
+def sample_messages():
+    rng = np.random.default_rng(0)
+    k = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    hdr = dict(rig="lab1", seq=7, stamp_ns=1_700_000_000_000_000_000)
+    return [
+        RgbdFrame(**hdr, camera_id="0", color=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                  depth=rng.uniform(0.3, 2, (48, 64)).astype(np.float32), intrinsics=k, world_to_camera=_pose()),
+        RgbdFrame(**hdr, camera_id="1", color=np.zeros((4, 5, 3), np.uint8),
+                  depth=np.full((4, 5), 800, np.uint16), depth_scale_m=0.001, intrinsics=k, world_to_camera=_pose()),
+        FeatureMap(**hdr, camera_id="0", frame_seq=7, backend="classical", scale=10.0,
+                   feats=rng.standard_normal((5, 6, 32)).astype(np.float16)),
+        InstanceMasks(**hdr, camera_id="0", backend="geometry", labels=["mug", "fork"],
+                      label_map=rng.integers(0, 3, (6, 8)).astype(np.int32),
+                      scores=np.array([0.9, 0.8], np.float32), instance_ids=np.array([1, 2], np.int32)),
+        InstanceMasks(**hdr, camera_id="0", backend="grounded-sam", labels=["mug"],
+                      probs=rng.uniform(0, 1, (2, 6, 8)).astype(np.float32),
+                      scores=np.array([0.9], np.float32), instance_ids=np.array([1], np.int32)),
+        KeypointSet(**hdr, labels=["mug"], points=rng.standard_normal((10, 3)).astype(np.float32),
+                    instance=np.ones(10, np.int32), feats=rng.standard_normal((10, 8)).astype(np.float32)),
+        KeypointSet(**hdr, points=np.zeros((0, 3), np.float32), instance=np.zeros(0, np.int32)),
+        Track(**hdr, source_seq=3, loss=0.25, points=np.zeros((4, 3)), instance=np.zeros(4, np.int32),
+              transforms=np.stack([np.eye(4)] * 2)),
+        Goal(**hdr, labels=["mug"], image=np.zeros((6, 8, 3), np.uint8), intrinsics=k, world_to_camera=_pose()),
+        Plan(**hdr, action_type="push_xy_m", cost=1.5, actions=np.zeros((5, 4)),
+             predicted_points=np.zeros((5, 10, 3))),
+        ArmCommand(**hdr, kind="joint_position", joint_positions=np.zeros(7), max_velocity_scale=0.5),
+        ArmCommand(**hdr, kind="cartesian_pose", pose=np.eye(4)),
+        ArmState(**hdr, mode="trajectory", estop=False, gripper_opening_m=0.04, joint_positions=np.zeros(7),
+                 joint_velocities=np.zeros(7), flange_pose=np.eye(4)),
+        ErrorReport(**hdr, source="fusion", key="d3f/lab1/camera/0/rgbd", message="bad"),
+        Heartbeat(**hdr, service="fusion", status="ok", uptime_s=12.5),
+    ]
+
+
+def _equal(a, b):
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+    return a == b
+
+
+@pytest.mark.parametrize("msg", sample_messages(), ids=lambda m: m.TYPE)
+def test_round_trip(msg):
+    out = codec.decode(codec.encode(msg))
+    assert type(out) is type(msg)
+    for name in vars(msg):
+        assert _equal(getattr(msg, name), getattr(out, name)), name
+
+
+def test_every_message_type_is_covered():
+    assert {m.TYPE for m in sample_messages()} == set(MESSAGE_TYPES)
+
+
+def test_decoded_arrays_are_zero_copy_views():
+    msg = sample_messages()[0]
+    payload = codec.encode(msg)
+    out = codec.decode(payload)
+    assert not out.color.flags.writeable  # a view into the payload, not a copy
+    assert np.shares_memory(out.color, np.frombuffer(payload, np.uint8))
+
+
+def test_depth_units():
+    msg = codec.decode(codec.encode(sample_messages()[1]))
+    np.testing.assert_allclose(msg.depth_m(), 0.8, rtol=1e-6)
+
+
+def _header_and_body(payload):
+    n = int.from_bytes(payload[4:8], "little")
+    return msgpack.unpackb(payload[8:8 + n], raw=False), payload[8 + n:]
+
+
+def _repack(header, body):
+    h = msgpack.packb(header, use_bin_type=True)
+    return b"D3FM" + len(h).to_bytes(4, "little") + h + body
+
+
+def _expect(payload, field):
+    with pytest.raises(MessageError) as err:
+        codec.decode(payload)
+    assert err.value.field == field, str(err.value)
+    return err.value
+
+
+def test_random_bytes():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        with pytest.raises(MessageError):
+            codec.decode(rng.integers(0, 256, rng.integers(0, 300), dtype=np.uint8).tobytes())
+    _expect(b"", "payload")
+
+
+def test_random_bytes_after_magic():
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        with pytest.raises(MessageError):
+            codec.decode(b"D3FM" + rng.integers(0, 256, rng.integers(0, 300), dtype=np.uint8).tobytes())
+
+
+def test_truncated_payloads():
+    payload = codec.encode(sample_messages()[0])
+    for cut in (3, 8, 20, len(payload) // 2, len(payload) - 1):
+        with pytest.raises(MessageError):
+            codec.decode(payload[:cut])
+    _expect(payload[:-1], "world_to_camera")  # the last array in the payload
+
+
+def test_schema_version_wrong_or_missing():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["schema"] = 99
+    assert "99" in str(_expect(_repack(header, body), "schema"))
+    del header["schema"]
+    _expect(_repack(header, body), "schema")
+
+
+def test_unknown_type():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["type"] = "teleport"
+    _expect(_repack(header, body), "type")
+
+
+def test_dtype_not_allowed():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["depth"][0] = "int64"
+    header["a"]["depth"][3] = 48 * 64 * 8
+    _expect(_repack(header, body + bytes(48 * 64 * 4)), "depth")
+    header["a"]["depth"][0] = "object"
+    _expect(_repack(header, body), "depth")
+
+
+def test_shape_byte_count_mismatch():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["color"][1] = [48, 64, 4]
+    _expect(_repack(header, body), "color")
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["color"][3] -= 1
+    _expect(_repack(header, body), "color")
+
+
+def test_absurd_dimensions_are_refused_before_allocation():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["color"][1] = [31623, 31623, 3]  # ~1e9 pixels
+    header["a"]["color"][3] = 31623 * 31623 * 3
+    err = _expect(_repack(header, body), "color")
+    assert "limit" in str(err)
+    header["a"]["color"][1] = [10_000, 10_000, 3]  # 3e8 elements: each axis fine, the total is not
+    header["a"]["color"][3] = 10_000 * 10_000 * 3
+    _expect(_repack(header, body), "color")
+
+
+def test_nan_and_inf_refused_where_not_allowed():
+    msg = sample_messages()[0]
+    msg.depth = msg.depth.copy()
+    payload = bytearray(codec.encode(msg))
+    header, body = _header_and_body(bytes(payload))
+    off = header["a"]["depth"][2]
+    body = bytearray(body)
+    body[off:off + 4] = np.float32(np.nan).tobytes()
+    _expect(_repack(header, bytes(body)), "depth")
+    body[off:off + 4] = np.float32(np.inf).tobytes()
+    _expect(_repack(header, bytes(body)), "depth")
+    with pytest.raises(MessageError):
+        bad = sample_messages()[10]
+        bad.joint_positions = np.array([0, 0, np.nan, 0, 0, 0, 0.0])
+        codec.encode(bad)
+
+
+def test_wrong_fixed_axis_and_missing_fields():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["intrinsics"][1] = [9]
+    _expect(_repack(header, body), "intrinsics")
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    del header["a"]["depth"]
+    _expect(_repack(header, body), "depth")
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    del header["f"]["camera_id"]
+    _expect(_repack(header, body), "camera_id")
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["f"]["camera_id"] = 5
+    _expect(_repack(header, body), "camera_id")
+    header["f"]["camera_id"] = "0"
+    header["f"]["surprise"] = 1
+    _expect(_repack(header, body), "surprise")
+
+
+def test_header_fields_validated():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["seq"] = -1
+    _expect(_repack(header, body), "seq")
+    header["seq"] = 1
+    header["rig"] = ""
+    _expect(_repack(header, body), "rig")
+
+
+def test_cross_field_validation():
+    msg = sample_messages()[0]
+    msg.depth = np.zeros((10, 10), np.float32)
+    with pytest.raises(MessageError) as err:
+        codec.encode(msg)
+    assert err.value.field == "depth"
+    msg = sample_messages()[0]
+    msg.world_to_camera = np.diag([1.0, 1.0, 2.0, 1.0])
+    with pytest.raises(MessageError):
+        codec.encode(msg)
+    cmd = ArmCommand(kind="fly")
+    with pytest.raises(MessageError) as err:
+        codec.encode(cmd)
+    assert err.value.field == "kind"
+    with pytest.raises(MessageError):
+        codec.encode(ArmCommand(kind="joint_position"))
