@@ -1,0 +1,43 @@
+import pytest
+
+from shared import keys
+from shared.config import BusConfig, ConfigError, from_dict, load
+
+
+def test_keys_follow_the_scheme():
+    assert keys.rgbd("lab1", "0") == "d3f/lab1/camera/0/rgbd"
+    assert keys.features("lab1", "cam2") == "d3f/lab1/features/cam2/map"
+    assert keys.errors("lab1", "fusion") == "d3f/lab1/errors/fusion/error"
+    assert keys.all_rgbd("lab1") == "d3f/lab1/camera/*/rgbd"
+    assert keys.worker_token("r", "features", "w-1") == "d3f/r/workers/features/w-1"
+    for k in (keys.keypoints("r"), keys.tracks("r"), keys.goal("r"), keys.plan("r"), keys.arm_command("r"),
+              keys.arm_state("r"), keys.heartbeat("r", "sim"), keys.masks("r", "1")):
+        assert k.startswith("d3f/r/") and len(k.split("/")) == 5
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "*", "x$", "**", "a b"])
+def test_key_chunks_are_validated(bad):
+    with pytest.raises(ValueError, match="key chunk"):
+        keys.rgbd(bad, "0")
+    with pytest.raises(ValueError):
+        keys.rgbd("lab", bad)
+
+
+def test_config_from_yaml_with_overrides(tmp_path):
+    path = tmp_path / "bus.yaml"
+    path.write_text("mode: client\nconnect: ['tcp/127.0.0.1:7447']\n")
+    cfg = load(BusConfig, path, ["connect_timeout_ms=5000", "multicast_scouting=false"])
+    assert cfg.mode == "client" and cfg.connect == ["tcp/127.0.0.1:7447"] and cfg.connect_timeout_ms == 5000
+
+
+def test_config_errors_are_clear(tmp_path):
+    with pytest.raises(ConfigError, match="unknown keys"):
+        from_dict(BusConfig, {"moed": "peer"})
+    with pytest.raises(ConfigError, match="needs at least one"):
+        from_dict(BusConfig, {"mode": "client"})
+    with pytest.raises(ConfigError, match="expected int"):
+        from_dict(BusConfig, {"connect_timeout_ms": "soon"})
+    with pytest.raises(ConfigError, match="does not exist"):
+        load(BusConfig, tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="key.sub=value"):
+        load(BusConfig, None, ["nonsense"])
