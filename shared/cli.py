@@ -9,6 +9,8 @@ import sys
 
 from shared.core.fusion import DEFAULT_MU_M
 
+SERVICES = {"camera": "services.camera.service", "fusion": "services.fusion.service"}
+
 
 def _add_frame_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder in the D³Fields layout (camera_<i>/...)")
@@ -49,6 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="outputs/demo")
     p.add_argument("--seed", type=int, default=0)
 
+    p = sub.add_parser("service", help="run one service process (camera, fusion)")
+    p.add_argument("name", choices=sorted(SERVICES))
+    p.add_argument("args", nargs=argparse.REMAINDER, help="--config FILE and --set key=value overrides")
+
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
     p.add_argument("suite", choices=["fusion", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
@@ -63,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     from shared import workflows
     from shared.core.datasets import DatasetError
 
+    if args.command == "service":
+        import importlib
+
+        return importlib.import_module(SERVICES[args.name]).main(args.args)
     try:
         if args.command == "query":
             out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)

@@ -107,8 +107,8 @@ class DescriptorField:
         sizes = [h * w for h, w in hw]
         self._depth_offsets = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.long, device=dev)
         self._img_w_long = torch.tensor([w for _, w in hw], dtype=torch.long, device=dev)
-        self._depth_flat = torch.cat([torch.as_tensor(np.ascontiguousarray(v.depth_m, dtype=np.float32)).reshape(-1)
-                                      for v in views]).to(dev)
+        self._depth_flat = torch.from_numpy(
+            np.concatenate([np.asarray(v.depth_m, dtype=np.float32).reshape(-1) for v in views])).to(dev)
         self._layers: dict[str, _Layer] = {}
         if all(v.color is not None for v in views):
             self.add_layer("color", [v.color.astype(np.float32) / 255.0 for v in views])
@@ -120,7 +120,8 @@ class DescriptorField:
             raise ValueError(f"layer {name}: {len(maps)} maps for {self.num_views} views")
         tabs, offsets, sizes, channels, start = [], [], [], None, 0
         for i, m in enumerate(maps):
-            t = torch.as_tensor(m)
+            # Decoded messages hold read-only buffers; torch wants writable memory, and cat copies anyway.
+            t = torch.from_numpy(np.array(m)) if isinstance(m, np.ndarray) and not m.flags.writeable else torch.as_tensor(m)
             if t.ndim != 3:
                 raise ValueError(f"layer {name}, view {i}: map must be (h, w, C), got {tuple(t.shape)}")
             h, w, c = t.shape

@@ -1,0 +1,13 @@
+# Camera service. backend.type: synth (built-in scene) or dataset (a D³Fields-layout folder).
+rig: default
+backend:
+  type: synth
+  seed: 0
+  objects: 3
+rate_hz: 2.0
+publish_masks: true   # simulated sources only: ground-truth segmentation, labelled sim-oracle
+bus:
+  mode: peer
+  listen: ["tcp/127.0.0.1:0"]
+  connect: []
+  multicast_scouting: false

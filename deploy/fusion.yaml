@@ -1,0 +1,12 @@
+# Fusion service: fuses the frame sets of these cameras and publishes keypoints.
+rig: default
+cameras: ["0", "1", "2", "3"]
+bounds: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2]   # workspace box, world metres: x0 x1 y0 y1 z0 z1
+per_instance: 100
+mu: 0.02
+device: cpu
+bus:
+  mode: peer
+  listen: ["tcp/127.0.0.1:0"]
+  connect: []
+  multicast_scouting: false

@@ -1,0 +1,1 @@
+"""Camera service: publishes RgbdFrame (and, where a backend has them, InstanceMasks) per camera."""

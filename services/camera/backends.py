@@ -1,0 +1,87 @@
+"""Camera backends behind one interface, chosen by the config's `type`.
+
+A backend yields frame sets: one `CameraFrame` per camera, captured together. Hardware backends import
+their vendor SDK lazily so that the rest of the system installs without it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+
+@dataclass
+class CameraFrame:
+    """color (H, W, 3) uint8 RGB; depth_m (H, W) float32 metres (0 = none); intrinsics (3, 3);
+    world_to_camera (4, 4); seg (H, W) instance ids or None (ground truth, simulated sources only)."""
+
+    camera_id: str
+    color: np.ndarray
+    depth_m: np.ndarray
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+    seg: np.ndarray | None = None
+
+
+class CameraBackend:
+    def frame_sets(self) -> Iterator[list[CameraFrame]]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+
+class DatasetCamera(CameraBackend):
+    """Replays a D³Fields-layout folder, all cameras of each time index together (optionally looping)."""
+
+    def __init__(self, path: str, loop: bool = False):
+        from shared.core.datasets import list_times
+
+        self.path = path
+        self.loop = loop
+        self.times = list_times(path)
+        if not self.times:
+            raise ValueError(f"{path}: no frames in camera_0/color/")
+
+    def frame_sets(self):
+        from shared.core.datasets import load_d3fields_frame
+
+        while True:
+            for t in self.times:
+                views, segs = load_d3fields_frame(self.path, t, with_seg=True)
+                yield [CameraFrame(v.camera_id, v.color, v.depth_m, v.intrinsics, v.world_to_camera, s)
+                       for v, s in zip(views, segs)]
+            if not self.loop:
+                return
+
+
+class SynthCamera(CameraBackend):
+    """Renders a random synthetic scene (shared.core.synth) from its ring of cameras, every set the same."""
+
+    def __init__(self, seed: int = 0, objects: int = 3):
+        from shared.core.synth import SynthScene
+
+        self.scene = SynthScene.random(seed, objects)
+        views, segs = self.scene.views()
+        self._set = [CameraFrame(v.camera_id, v.color, v.depth_m, v.intrinsics, v.world_to_camera, s)
+                     for v, s in zip(views, segs)]
+
+    def frame_sets(self):
+        while True:
+            yield self._set
+
+
+BACKENDS = {"dataset": DatasetCamera, "synth": SynthCamera}
+
+
+def make_backend(spec: dict) -> CameraBackend:
+    spec = dict(spec)
+    kind = spec.pop("type", None)
+    if kind not in BACKENDS:
+        raise ValueError(f"camera backend type {kind!r} unknown; available: {sorted(BACKENDS)}")
+    try:
+        return BACKENDS[kind](**spec)
+    except TypeError as exc:
+        raise ValueError(f"camera backend {kind!r}: bad parameters {spec} ({exc})") from None

@@ -1,0 +1,1 @@
+"""Fusion service: frame sets (RgbdFrame + InstanceMasks of every camera) → fused field → KeypointSet."""

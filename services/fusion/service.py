@@ -1,0 +1,129 @@
+"""Fusion service: config → session → subscribe (rgbd, masks) → fuse + keypoints → publish KeypointSet.
+
+Zenoh callbacks only file messages into the assembler; the fusion itself runs in this service's worker
+thread on the newest complete frame set, so a slow fusion never stalls the session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+import time
+
+import numpy as np
+
+from services.common import Heartbeats, stop_on_signals
+from services.fusion.assembler import FrameSetAssembler
+from shared import keys
+from shared.bus import Bus
+from shared.config import BusConfig, load
+from shared.core.fusion import DescriptorField, View, labels_to_probs
+from shared.core.keypoints import extract_keypoints
+from shared.messages import InstanceMasks, KeypointSet, RgbdFrame
+
+log = logging.getLogger("d3f.fusion")
+
+
+@dataclasses.dataclass
+class FusionServiceConfig:
+    rig: str = "default"
+    cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
+    bounds: list = dataclasses.field(default_factory=lambda: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2])  # world m
+    per_instance: int = 100
+    mu: float = 0.02
+    device: str = "cpu"
+    max_sets: int = 0  # 0 = run until stopped
+    bus: BusConfig = dataclasses.field(default_factory=BusConfig)
+
+    def validate(self):
+        b = np.asarray(self.bounds, dtype=float)
+        if b.shape != (6,) or not (b[1::2] > b[0::2]).all():
+            raise ValueError(f"bounds must be [x0, x1, y0, y1, z0, z1] with x0 < x1 etc., got {self.bounds}")
+        if self.per_instance < 1:
+            raise ValueError("per_instance must be at least 1")
+
+
+def fuse_frame_set(cfg: FusionServiceConfig, entry: dict):
+    """Core call for one complete set: views and masks of every camera → KeypointResult and labels."""
+    views, masks, labels = [], [], {}
+    num = 0
+    for cam in cfg.cameras:
+        m: InstanceMasks = entry[(cam, "masks")]
+        if m.label_map is not None:
+            num = max(num, int(m.label_map.max(initial=0)))
+        for i, name in zip(m.instance_ids.tolist(), m.labels):
+            labels[int(i)] = name
+    for cam in cfg.cameras:
+        f: RgbdFrame = entry[(cam, "rgbd")]
+        m = entry[(cam, "masks")]
+        views.append(View(f.depth_m(), f.intrinsics, f.world_to_camera, np.asarray(f.color), camera_id=cam))
+        if m.label_map is not None:
+            if m.label_map.shape != f.depth.shape:
+                raise ValueError(f"camera {cam}: mask {m.label_map.shape} and depth {f.depth.shape} differ")
+            masks.append(labels_to_probs(m.label_map.astype(np.int64), num))
+        else:
+            probs = np.moveaxis(np.asarray(m.probs, dtype=np.float32), 0, -1)
+            num = max(num, probs.shape[-1] - 1)
+            masks.append(probs)
+    if len({mk.shape[-1] for mk in masks}) != 1:
+        raise ValueError("cameras disagree on the number of instances")
+    field = DescriptorField(views, mu=cfg.mu, device=cfg.device)
+    res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
+                            feature_layer="color")
+    return res, [labels.get(i, f"instance_{i}") for i in range(1, masks[0].shape[-1])]
+
+
+def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
+    own_bus = bus is None
+    bus = bus or Bus(cfg.bus, cfg.rig, "fusion")
+    assembler = FrameSetAssembler(cfg.cameras)
+
+    def on_rgbd(key, msg: RgbdFrame):
+        assembler.add(msg.seq, msg.camera_id, "rgbd", msg)
+
+    def on_masks(key, msg: InstanceMasks):
+        assembler.add(msg.frame_seq, msg.camera_id, "masks", msg)
+
+    bus.subscribe(keys.all_rgbd(cfg.rig), on_rgbd, expected=RgbdFrame)
+    bus.subscribe(keys.all_masks(cfg.rig), on_masks, expected=InstanceMasks)
+    beats = Heartbeats(bus, "fusion")
+    done = 0
+    try:
+        while not stop.is_set():
+            item = assembler.take(timeout_s=0.2)
+            if item is None:
+                continue
+            seq, entry = item
+            t0 = time.perf_counter()
+            try:
+                res, labels = fuse_frame_set(cfg, entry)
+            except Exception as exc:  # bad data in one set must not stop the service
+                log.exception("frame set %d failed", seq)
+                bus.report_error(keys.all_rgbd(cfg.rig), f"frame set {seq}: {type(exc).__name__}: {exc}")
+                continue
+            stamp = entry[(cfg.cameras[0], "rgbd")].stamp_ns
+            bus.publish(keys.keypoints(cfg.rig),
+                        KeypointSet(rig=cfg.rig, seq=seq, stamp_ns=stamp, labels=labels,
+                                    points=res.points.astype(np.float32), instance=res.instance.astype(np.int32),
+                                    feats=None if res.feats is None else res.feats.astype(np.float32)))
+            done += 1
+            log.info("frame set %d: %d keypoints in %.2f s", seq, len(res.points), time.perf_counter() - t0)
+            if cfg.max_sets and done >= cfg.max_sets:
+                break
+    finally:
+        beats.stop()
+        if own_bus:
+            bus.close()
+    return done
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="d3f service fusion")
+    p.add_argument("--config", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = p.parse_args(argv)
+    cfg = load(FusionServiceConfig, args.config, args.set)
+    run(cfg, stop_on_signals())
+    return 0

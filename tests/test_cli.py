@@ -1,0 +1,79 @@
+"""The `d3f` command line end to end on a synthetic scene."""
+
+import numpy as np
+import pytest
+
+from shared.cli import main
+from shared.core.mesh import read_ply
+from shared.core.synth import SynthScene
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("scene")
+    assert main(["synth", "--out", str(out), "--seed", "4"]) == 0
+    return out
+
+
+def test_synth_writes_layout_and_ground_truth(scene_dir):
+    for i in range(4):
+        for sub in ("color/0.png", "depth/0.png", "seg/0.png", "camera_extrinsics.npy", "camera_params.npy"):
+            assert (scene_dir / f"camera_{i}" / sub).is_file()
+    scene = SynthScene.from_json((scene_dir / "scene.json").read_text())
+    assert scene.num_instances == 3
+
+
+def test_query(scene_dir, tmp_path):
+    scene = SynthScene.from_json((scene_dir / "scene.json").read_text())
+    obj = next(p for p in scene.primitives if p.instance == 1)
+    top = np.array(obj.center) + [0, 0, obj.size[0] if obj.kind == "sphere" else obj.size[2]]
+    pts = np.array([top, top + [0, 0, 0.01], [0, 0, 5.0]], np.float32)
+    np.save(tmp_path / "p.npy", pts)
+    out = tmp_path / "o.npz"
+    assert main(["query", "--data", str(scene_dir), "--time", "0", "--points", str(tmp_path / "p.npy"),
+                 "--out", str(out), "--features", "rgb"]) == 0
+    res = np.load(out)
+    assert res["dist"].shape == (3,) and res["feats"].shape == (3, 3)
+    assert abs(res["dist"][0]) < 2e-3 and 0.005 < res["dist"][1] <= 0.02
+    assert list(res["valid"]) == [True, True, False]
+
+
+def test_query_bad_points_file(scene_dir, tmp_path, capsys):
+    np.save(tmp_path / "p.npy", np.zeros((4, 2)))
+    assert main(["query", "--data", str(scene_dir), "--time", "0", "--points", str(tmp_path / "p.npy"),
+                 "--out", str(tmp_path / "o.npz")]) == 2
+    assert "(N, 3)" in capsys.readouterr().err
+    assert main(["query", "--data", str(tmp_path / "none"), "--time", "0", "--points", str(tmp_path / "p.npy"),
+                 "--out", str(tmp_path / "o.npz")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_keypoints_and_mesh(scene_dir, tmp_path):
+    scene = SynthScene.from_json((scene_dir / "scene.json").read_text())
+    out = tmp_path / "k.npz"
+    bounds = ["-0.4", "0.4", "-0.35", "0.35", "0", "0.2"]
+    assert main(["keypoints", "--data", str(scene_dir), "--time", "0", "--bounds", *bounds,
+                 "--per-instance", "50", "--out", str(out)]) == 0
+    k = np.load(out)
+    assert np.bincount(k["instance"]).tolist() == [0, 50, 50, 50]
+    assert np.abs(scene.sdf(k["points"])).max() < 3e-3
+    ply = tmp_path / "m.ply"
+    assert main(["mesh", "--data", str(scene_dir), "--time", "0", "--bounds", *bounds, "--voxel", "0.008",
+                 "--out", str(ply)]) == 0
+    verts, faces, cols = read_ply(ply)
+    assert len(faces) > 100 and cols is not None
+    assert np.median(np.abs(scene.sdf(verts))) < 3e-3
+
+
+def test_bad_bounds(scene_dir, tmp_path, capsys):
+    assert main(["keypoints", "--data", str(scene_dir), "--time", "0", "--bounds", "1", "0", "0", "1", "0", "1",
+                 "--out", str(tmp_path / "k.npz")]) == 2
+    assert "X0 < X1" in capsys.readouterr().err
+
+
+def test_demo_writes_every_output(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    for name in ("keypoints.npz", "mesh_instance.ply", "mesh_color.ply", "demo.rrd"):
+        assert (out / name).stat().st_size > 1000, name
+    assert (out / "demo.rrd").read_bytes()[:4] == b"RRF2"

@@ -1,0 +1,98 @@
+"""Camera and fusion services wired over real Zenoh sessions on loopback."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.camera.service import CameraServiceConfig
+from services.camera.service import run as run_camera
+from services.fusion.assembler import FrameSetAssembler
+from services.fusion.service import FusionServiceConfig
+from services.fusion.service import run as run_fusion
+from shared import keys
+from shared.bus import Bus
+from shared.config import BusConfig, load
+from shared.core.synth import SynthScene
+from shared.messages import ErrorReport, KeypointSet, RgbdFrame
+from tests.conftest import free_port
+
+RIG = "svc"
+
+
+def test_assembler_completes_and_bounds_memory():
+    a = FrameSetAssembler(["0", "1"], max_pending=2)
+    assert not a.add(1, "0", "rgbd", "r0")
+    assert not a.add(1, "0", "masks", "m0")
+    assert not a.add(1, "1", "rgbd", "r1")
+    assert not a.add(1, "9", "rgbd", "x")  # unknown camera ignored
+    assert a.add(1, "1", "masks", "m1")
+    seq, entry = a.take(0.1)
+    assert seq == 1 and entry[("1", "masks")] == "m1"
+    assert a.take(0.05) is None  # taken once
+    for s in range(2, 8):
+        a.add(s, "0", "rgbd", "r")
+    assert len(a._pending) == 2 and a.dropped >= 4
+    assert not a.add(1, "0", "rgbd", "late")  # older than a completed set
+
+
+def test_configs_load_from_deploy():
+    cam = load(CameraServiceConfig, "deploy/camera.yaml", ["backend.seed=5"])
+    assert cam.backend == {"type": "synth", "seed": 5, "objects": 3}
+    fus = load(FusionServiceConfig, "deploy/fusion.yaml", ["per_instance=20"])
+    assert fus.per_instance == 20 and fus.bus.multicast_scouting is False
+    with pytest.raises(ValueError, match="bounds"):
+        load(FusionServiceConfig, None, ["bounds=[1, 0, 0, 1, 0, 1]"])
+
+
+def test_camera_to_fusion_keypoints_over_zenoh(tmp_path):
+    scene = SynthScene.random(seed=2, num_objects=3)
+    scene.write(tmp_path / "scene")
+    port = free_port()
+    hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "test")
+    peer = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"])
+    got, errors = [], []
+    hub.subscribe(keys.keypoints(RIG), lambda k, m: got.append(m), expected=KeypointSet)
+    hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m), expected=ErrorReport)
+    stop = threading.Event()
+    fusion_cfg = FusionServiceConfig(rig=RIG, per_instance=30, max_sets=1, bus=peer)
+    fusion = threading.Thread(target=run_fusion, args=(fusion_cfg, stop), daemon=True)
+    fusion.start()
+    time.sleep(1.0)  # let the fusion subscriptions propagate
+    # A malformed frame first: reported on the errors key, and the service keeps going.
+    hub.session.put(keys.rgbd(RIG, "0"), b"D3FM\x05\x00\x00\x00junk!")
+    cam_cfg = CameraServiceConfig(rig=RIG, backend={"type": "dataset", "path": str(tmp_path / "scene"),
+                                                     "loop": True},
+                                  rate_hz=2.0, max_frame_sets=6, bus=peer)
+    camera = threading.Thread(target=run_camera, args=(cam_cfg, stop), daemon=True)
+    camera.start()
+    try:
+        deadline = time.monotonic() + 40
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert got, "no keypoints arrived"
+        kp = got[0]
+        assert np.bincount(kp.instance).tolist() == [0, 30, 30, 30]
+        assert np.abs(scene.sdf(kp.points)).max() < 3e-3
+        assert kp.feats.shape == (90, 3)
+        assert any("malformed" in e.message and e.source == "fusion" for e in errors)
+    finally:
+        stop.set()
+        fusion.join(10)
+        camera.join(10)
+        hub.close()
+    assert not fusion.is_alive() and not camera.is_alive()
+
+
+def test_fusion_reports_inconsistent_sets(tmp_path):
+    """A frame set whose mask and depth sizes disagree is reported, not fatal."""
+    from services.fusion.service import fuse_frame_set
+    from shared.messages import InstanceMasks
+
+    f = RgbdFrame(camera_id="0", color=np.zeros((4, 4, 3), np.uint8), depth=np.ones((4, 4), np.float32),
+                  intrinsics=np.eye(3), world_to_camera=np.eye(4))
+    m = InstanceMasks(camera_id="0", labels=[], label_map=np.zeros((5, 5), np.int32),
+                      scores=np.zeros(0, np.float32), instance_ids=np.zeros(0, np.int32))
+    with pytest.raises(ValueError, match="camera 0"):
+        fuse_frame_set(FusionServiceConfig(cameras=["0"]), {("0", "rgbd"): f, ("0", "masks"): m})
