@@ -17,7 +17,9 @@ import zenoh
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import BusConfig
-from shared.messages import ErrorReport, Message, MessageError
+from shared.messages import ErrorReport, FeatureMap, InstanceMasks, Message, MessageError, RgbdFrame
+
+SENSOR_STREAMS = (RgbdFrame, FeatureMap, InstanceMasks)
 
 log = logging.getLogger(__name__)
 
@@ -55,11 +57,16 @@ class Bus:
 
     # -- publishing ---------------------------------------------------------------------------------------
     def publish(self, key: str, msg: Message) -> None:
+        """Encode and put `msg` on `key`. Sensor streams (frames, features, masks) may drop under congestion
+        (latest wins); everything else (commands, states, plans, errors) blocks rather than being lost."""
         payload = encode(msg)
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
-                pub = self._publishers[key] = self.session.declare_publisher(key)
+                droppable = isinstance(msg, SENSOR_STREAMS)
+                pub = self._publishers[key] = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.DROP if droppable
+                    else zenoh.CongestionControl.BLOCK)
         pub.put(payload)
 
     def report_error(self, key: str, message: str) -> None:

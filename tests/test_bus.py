@@ -126,7 +126,7 @@ def test_slow_consumer_does_not_block_other_subscribers(pair):
         for i in range(10):
             a.publish(keys.rgbd(RIG, "2"), _frame(i))
             a.publish(keys.heartbeat(RIG, "h"), Heartbeat(rig=RIG, seq=i + 1))
-        assert wait_for(lambda: 10 in fast, timeout_s=1.5)
+        assert wait_for(lambda: 10 in fast, timeout_s=1.5), fast
     finally:
         stop.set()
         t.join(2)
