@@ -1,0 +1,90 @@
+"""Gen3 description, Pinocchio kinematics against MuJoCo, IK."""
+
+import numpy as np
+import pytest
+
+from shared.robot import description as gen3
+from shared.robot.kinematics import Gen3Kinematics
+
+HOME = np.array([0.0, 0.35, np.pi, -2.2, 0.0, -1.0, np.pi / 2])
+
+
+@pytest.fixture(scope="module")
+def kin():
+    return Gen3Kinematics(base_to_world=np.eye(4))
+
+
+def test_committed_urdf_is_the_generated_one():
+    assert gen3.URDF_PATH.read_text() == gen3.build_urdf()
+
+
+def test_zero_pose_matches_kinova_published_height(kin):
+    flange = kin.fk(np.zeros(7), frame=gen3.FLANGE_LINK)
+    # Sum of the published offsets along the vertical chain at q = 0.
+    assert flange[:3, 3] == pytest.approx([0.0, -0.0248501, 1.187385], abs=1e-6)
+
+
+def test_limits_from_the_description(kin):
+    assert kin.upper[1] == pytest.approx(2.41) and kin.upper[3] == pytest.approx(2.66)
+    assert kin.upper[5] == pytest.approx(2.23) and kin.upper[0] >= 50
+    np.testing.assert_allclose(kin.velocity_limits, [1.3963] * 4 + [1.2218] * 3)
+    # Link masses, shoulder to bracelet (the bracelet body also carries the flange and gripper, fixed to it).
+    masses = [kin.model.inertias[i].mass for i in range(1, 8)]
+    np.testing.assert_allclose(masses[:6], [1.377, 1.164, 1.164, 0.930, 0.678, 0.678], rtol=1e-6)
+    assert masses[6] > 0.5
+
+
+def test_pinocchio_fk_agrees_with_mujoco_bodies():
+    from services.sim.world import SimConfig, SimWorld
+
+    world = SimWorld(SimConfig())
+    kin = Gen3Kinematics(base_to_world=world.base_transform)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = np.clip(rng.uniform(-3, 3, 7), kin.lower, kin.upper)
+        world.reset(q)
+        frames = kin.all_frames(q)
+        for name in gen3.LINK_NAMES[1:] + [gen3.FLANGE_LINK, gen3.TCP_LINK]:
+            mj = world.body_pose(name)
+            pin_pose = frames[name]
+            assert np.abs(mj[:3, 3] - pin_pose[:3, 3]).max() < 1e-6, name
+            assert np.abs(mj[:3, :3] - pin_pose[:3, :3]).max() < 1e-6, name
+
+
+def test_jacobian_matches_finite_differences(kin):
+    q = HOME + 0.1
+    j = kin.jacobian(q)
+    eps = 1e-6
+    for i in range(7):
+        dq = np.zeros(7)
+        dq[i] = eps
+        dp = (kin.fk(q + dq)[:3, 3] - kin.fk(q - dq)[:3, 3]) / (2 * eps)
+        np.testing.assert_allclose(j[:3, i], dp, atol=1e-6)
+
+
+def test_ik_reaches_random_reachable_poses(kin):
+    rng = np.random.default_rng(7)
+    results = []
+    for _ in range(60):
+        q_true = np.clip(HOME + rng.normal(0, 0.5, 7), kin.lower, kin.upper)
+        target = kin.fk(q_true)
+        res = kin.ik(target, HOME)
+        results.append(res.success)
+        if res.success:
+            reached = kin.fk(res.q)
+            assert np.linalg.norm(reached[:3, 3] - target[:3, 3]) < 1e-3
+            rot_err = np.arccos(np.clip((np.trace(reached[:3, :3].T @ target[:3, :3]) - 1) / 2, -1, 1))
+            assert rot_err < 0.01
+            assert kin.within_limits(res.q)
+        else:
+            assert res.message and res.position_error_m + res.rotation_error_rad > 1e-4
+    assert np.mean(results) >= 0.97
+
+
+def test_ik_reports_unreachable_targets(kin):
+    target = np.eye(4)
+    target[:3, 3] = [1.5, 0.0, 0.4]  # beyond the 0.9 m reach
+    res = kin.ik(target, HOME)
+    assert not res.success and "not reached" in res.message and res.position_error_m > 0.4
+    with pytest.raises(ValueError):
+        kin.ik(np.full((4, 4), np.nan), HOME)
