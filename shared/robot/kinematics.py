@@ -139,8 +139,10 @@ class Gen3Kinematics:
             lam2 = lam ** 2 + 1e-3 * max(0.0, 1.0 - sigma_min / 0.05) ** 2
             pinv = j.T @ np.linalg.inv(j @ j.T + lam2 * eye)
             dq = pinv @ err
-            # Posture in the null space of the task.
-            dq += (np.eye(7) - pinv @ j) @ (k_post * (posture - q))
+            # Posture in the null space of the task; faded out near the target, where the damped projector's
+            # leak would otherwise hold the solution a fraction of a millimetre off.
+            fade = min(1.0, perr / 0.01 + rerr / 0.1)
+            dq += (np.eye(7) - pinv @ j) @ (k_post * fade * (posture - q))
             norm = np.abs(dq).max()
             if norm > max_step:
                 dq *= max_step / norm

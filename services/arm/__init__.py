@@ -1,0 +1,1 @@
+"""Arm service: the Gen3 controller (trajectories, primitives) behind the safety layer; sim or Kortex backend."""
