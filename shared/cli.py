@@ -9,7 +9,8 @@ import sys
 
 from shared.core.fusion import DEFAULT_MU_M
 
-SERVICES = {"camera": "services.camera.service", "fusion": "services.fusion.service"}
+SERVICES = {"camera": "services.camera.service", "fusion": "services.fusion.service",
+            "sim": "services.sim.service", "arm": "services.arm.service"}
 
 
 def _add_frame_args(p: argparse.ArgumentParser) -> None:
@@ -50,6 +51,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scene")
     p.add_argument("--out", default="outputs/demo")
     p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("sim", help="simulated tabletop: render task episodes")
+    simsub = p.add_subparsers(dest="sim_command", required=True)
+    r = simsub.add_parser("render", help="write an episode's frames (D³Fields layout) and its goal")
+    r.add_argument("--task", required=True, choices=["rearrange", "push", "debris", "mug-upright"])
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--steps", type=int, default=1, help="frames to write, one per --step-s of physics")
+    r.add_argument("--step-s", type=float, default=0.1)
+    r.add_argument("--style", default="same", choices=["same", "other-instances", "color-shift", "sketch",
+                                                       "painterly"])
+    r.add_argument("--depth-noise", type=float, default=0.0, help="depth noise std at 1 m (metres)")
+    r.add_argument("--holes", type=float, default=0.0, help="fraction of pixels without depth")
+    r.add_argument("--out", required=True)
 
     p = sub.add_parser("service", help="run one service process (camera, fusion)")
     p.add_argument("name", choices=sorted(SERVICES))
@@ -97,6 +111,13 @@ def main(argv: list[str] | None = None) -> int:
             print("demo outputs:")
             for k, v in res.items():
                 print(f"  {k}: {v}")
+        elif args.command == "sim":
+            from services.sim.episode import render_episode
+            from services.sim.world import SimConfig
+
+            cfg = SimConfig(seed=args.seed, depth_noise_std_m=args.depth_noise, depth_hole_fraction=args.holes)
+            out = render_episode(args.task, args.seed, args.steps, args.out, args.style, args.step_s, cfg)
+            print(f"{out}: {args.steps} frame sets of task {args.task} (seed {args.seed}), goal in {out}/goal")
         elif args.command == "bench":
             from shared import bench
 

@@ -30,8 +30,8 @@ class SimConfig:
     camera_target: tuple = (0.0, 0.0, 0.05)
     camera_azimuths_deg: tuple = (45.0, 135.0, 225.0, 315.0)
     # The goal image's reference camera: a view the rig does not have, looking down over the workspace.
-    reference_eye_m: tuple = (0.35, -0.05, 0.85)
-    reference_target_m: tuple = (0.0, 0.0, 0.0)
+    reference_eye_m: tuple = (0.4, -0.05, 0.7)
+    reference_target_m: tuple = (0.02, 0.0, 0.0)
     depth_noise_std_m: float = 0.0  # Gaussian noise at 1 m, growing with the square of depth
     depth_hole_fraction: float = 0.0  # random pixels with no depth
     timestep_s: float = 0.002

@@ -1,0 +1,72 @@
+"""Render a task episode to disk: frames in the D³Fields layout plus the goal, for any user of the fusion tools.
+
+Layout written under OUT:
+    camera_<i>/{color,depth,seg}/<t>.png, camera_<i>/camera_extrinsics.npy (world→camera), camera_params.npy
+    goal/color.png (styled goal image), goal/seg.png (goal-state instance ids in the reference view),
+    goal/camera_params.npy + camera_extrinsics.npy (approximate, as a user gets them),
+    goal/true_camera_params.npy + true_camera_extrinsics.npy, task.json (objects, instance ids, poses)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from services.sim.tasks import apply_state, make_episode, render_goal
+from services.sim.world import SimConfig, SimWorld
+from shared.core.datasets import write_d3fields_frame
+from shared.core.fusion import View
+
+log = logging.getLogger(__name__)
+
+
+def _params(k: np.ndarray) -> np.ndarray:
+    return np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]])
+
+
+def build_episode_worlds(task: str, seed: int, style: str = "same", cfg: SimConfig | None = None):
+    """The episode, its world at the start state, and the goal image."""
+    ep = make_episode(task, seed, style)
+    world = SimWorld(cfg or SimConfig(seed=seed), ep.objects)
+    goal_world = SimWorld(cfg or SimConfig(seed=seed), ep.goal_objects) if ep.goal_objects else None
+    goal = render_goal(world, ep, goal_world=goal_world)
+    if goal_world is not None:
+        goal_world.close()
+    ep.start = apply_state(world, ep.start)
+    return ep, world, goal
+
+
+def render_episode(task: str, seed: int, steps: int, out_dir, style: str = "same", step_s: float = 0.1,
+                   cfg: SimConfig | None = None) -> Path:
+    out = Path(out_dir)
+    ep, world, goal = build_episode_worlds(task, seed, style, cfg)
+    try:
+        gdir = out / "goal"
+        gdir.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(gdir / "color.png"), cv2.cvtColor(goal.image, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(gdir / "seg.png"), goal.seg.astype(np.uint16))
+        np.save(gdir / "camera_params.npy", _params(goal.approx_intrinsics))
+        np.save(gdir / "camera_extrinsics.npy", goal.approx_world_to_camera)
+        np.save(gdir / "true_camera_params.npy", _params(goal.intrinsics))
+        np.save(gdir / "true_camera_extrinsics.npy", goal.world_to_camera)
+        meta = {"task": task, "seed": seed, "style": style, "steps": steps, "step_s": step_s,
+                "objects": [{"name": o.name, "category": o.category, "instance": o.instance} for o in world.objects],
+                "scored": ep.scored, "union_score": ep.union_score,
+                "start": {k: [list(map(float, p)), list(map(float, q))] for k, (p, q) in ep.start.items()},
+                "goal": {k: [list(map(float, p)), list(map(float, q))] for k, (p, q) in ep.goal.items()}}
+        (out / "task.json").write_text(json.dumps(meta, indent=1))
+        for t in tqdm(range(steps), desc=f"render {task}", disable=steps < 3):
+            rendered = world.render_all()
+            views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color, camera_id=str(i))
+                     for i, r in enumerate(rendered)]
+            write_d3fields_frame(out, t, views, [r.seg for r in rendered])
+            world.step(step_s)
+    finally:
+        world.close()
+    log.info("episode %s seed %d: %d frames in %s", task, seed, steps, out)
+    return out

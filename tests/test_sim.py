@@ -1,0 +1,253 @@
+"""MuJoCo world: cameras, rendering, tasks and scoring, scripted manipulation, the safety layer."""
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from services.arm.backends import SimWorldArm  # noqa: E402
+from services.arm.controller import ArmController  # noqa: E402
+from services.sim.objects import CATEGORIES, make_object  # noqa: E402
+from services.sim.tasks import (TASKS, apply_state, correspondence_accuracy, make_episode, pose_to_tf,  # noqa: E402
+                                render_goal, score_final_state, stylise, true_goal_pixels)
+from services.sim.world import SimConfig, SimWorld  # noqa: E402
+from shared.robot.kinematics import Gen3Kinematics  # noqa: E402
+from shared.robot.primitives import grasp_and_place, push, top_down_pose  # noqa: E402
+from shared.robot.safety import SafetyError, SafetyLimits  # noqa: E402
+from shared.robot.trajectory import joint_move  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def scene_world():
+    objs = [make_object("mug", 1), make_object("box", 2), make_object("fork", 3), make_object("shoe", 4)]
+    world = SimWorld(SimConfig(), objs)
+    for o, xy in zip(objs, [(0, 0), (0.15, 0.1), (-0.1, 0.15), (0.1, -0.15)]):
+        world.set_object_pose(o.name, [xy[0], xy[1], 0.001], [1, 0, 0, 0])
+    world.forward()
+    world.step(0.3)
+    yield world
+    world.close()
+
+
+def test_rendered_depth_back_projects_onto_geometry(scene_world):
+    w = scene_world
+    rng = np.random.default_rng(0)
+    for cam in w.camera_ids:
+        view = w.render(cam, noise=False)
+        assert view.color.shape == (480, 640, 3) and view.depth_m.dtype == np.float32
+        rows, cols = np.nonzero(view.depth_m > 0)
+        pick = rng.choice(len(rows), 300, replace=False)
+        k, w2c = view.intrinsics, view.world_to_camera
+        c2w = np.linalg.inv(w2c)
+        errs = []
+        for r, c in zip(rows[pick], cols[pick]):
+            z = view.depth_m[r, c]
+            p_cam = np.array([(c - k[0, 2]) / k[0, 0] * z, (r - k[1, 2]) / k[1, 1] * z, z])
+            p = c2w[:3, :3] @ p_cam + c2w[:3, 3]
+            origin = c2w[:3, 3]
+            direction = (p - origin) / np.linalg.norm(p - origin)
+            geom = np.array([-1], dtype=np.int32)
+            dist = mujoco.mj_ray(w.model, w.data, origin, direction, None, 1, -1, geom)
+            errs.append(abs(dist - np.linalg.norm(p - origin)))
+        assert np.max(errs) < 1e-3, cam
+        # Segmentation names the object the pixel sees.
+        assert set(np.unique(view.seg)) <= {0, 1, 2, 3, 4} and len(np.unique(view.seg)) >= 3
+
+
+def test_renders_are_deterministic_for_a_seed():
+    cfg = SimConfig(seed=5, depth_noise_std_m=0.002, depth_hole_fraction=0.01)
+    renders = []
+    for _ in range(2):
+        ep = make_episode("rearrange", 4)
+        world = SimWorld(cfg, ep.objects)
+        apply_state(world, ep.start)
+        renders.append(world.render("camera_0"))
+        world.close()
+    a, b = renders
+    assert np.array_equal(a.color, b.color) and np.array_equal(a.depth_m, b.depth_m)
+    assert np.array_equal(a.seg, b.seg)
+    assert (a.depth_m == 0).mean() > 0.005  # holes were applied
+
+
+def test_object_sets_vary_within_each_category():
+    for cat in CATEGORIES:
+        a, b = make_object(cat, 1), make_object(cat, 2)
+        assert a.rgba != b.rgba
+        assert [p.size for p in a.parts] != [p.size for p in b.parts]
+    mug = make_object("mug", 3)
+    assert len(mug.parts) >= 3  # body and handle
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_task_scorer_goal_and_start(task):
+    ep = make_episode(task, 2)
+    world = SimWorld(SimConfig(), ep.objects)
+    goal = render_goal(world, ep)
+    assert score_final_state(world, ep, goal) >= 0.95  # the goal state itself
+    apply_state(world, ep.start)
+    assert score_final_state(world, ep, goal) < 0.5  # the start state
+    assert goal.image.shape == (480, 640, 3)
+    assert np.abs(goal.approx_world_to_camera - goal.world_to_camera).max() < 0.05
+    world.close()
+
+
+def test_goal_styles_and_other_instances():
+    ep = make_episode("rearrange", 6, "other-instances")
+    world = SimWorld(SimConfig(), ep.objects)
+    goal_world = SimWorld(SimConfig(), ep.goal_objects)
+    goal = render_goal(world, ep, goal_world=goal_world)
+    same = render_goal(world, make_episode("rearrange", 6, "same"))
+    assert not np.array_equal(goal.image, same.image)  # other shapes and colours
+    assert np.array_equal(goal.seg, same.seg)  # scored on the task's own objects
+    for style in ("color-shift", "sketch", "painterly"):
+        out = stylise(same.image, style, 1)
+        assert out.shape == same.image.shape and out.dtype == np.uint8
+        assert np.abs(out.astype(int) - same.image).mean() > 5
+    world.close()
+    goal_world.close()
+
+
+def test_correspondence_accuracy_with_true_goal_pixels():
+    ep = make_episode("push", 3)
+    world = SimWorld(SimConfig(), ep.objects)
+    goal = render_goal(world, ep)
+    goal_tf = {n: pose_to_tf(*world.object_pose(n)) for n in ep.scored}
+    apply_state(world, ep.start)
+    start_tf = {n: pose_to_tf(*world.object_pose(n)) for n in ep.scored}
+    name = ep.scored[0]
+    # Points on the object's top at the start state land on its goal mask.
+    top = start_tf[name] @ np.array([0, 0, 0.01, 1.0])
+    pts = top[:3] + np.random.default_rng(0).normal(0, 0.005, (20, 3))
+    uv = true_goal_pixels(pts, [name] * 20, start_tf, goal_tf, goal.intrinsics, goal.world_to_camera)
+    inst = next(o.instance for o in world.objects if o.name == name)
+    hits = goal.seg[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)] == inst
+    assert hits.mean() > 0.8
+    acc = correspondence_accuracy(uv + [3.0, 4.0], uv)  # every prediction 5 px off
+    assert acc[5] == 1.0 and all(v == 1.0 for v in acc.values())
+    acc = correspondence_accuracy(uv + [30.0, 0.0], uv)
+    assert acc[5] == 0.0 and acc[30] == 1.0
+    world.close()
+
+
+@pytest.fixture
+def arm_world():
+    box = make_object("box", 2)
+    world = SimWorld(SimConfig(), [box])
+    world.set_object_pose(box.name, [0.05, -0.1, 0.0], [1, 0, 0, 0])
+    world.forward()
+    world.step(0.3)
+    kin = Gen3Kinematics(base_to_world=world.base_transform)
+    yield world, box, kin
+    world.close()
+
+
+def test_scripted_pick_and_place(arm_world):
+    world, box, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    p0 = world.object_pose(box.name)[0]
+    h = box.extra["half_extents"][2]
+    grasp = top_down_pose([p0[0], p0[1], max(2 * h - 0.02, 0.022)], 0.0)
+    target = np.array([0.15, 0.15])
+    place = top_down_pose([target[0], target[1], grasp[2, 3] + 0.003], 0.0)
+    rep = ctl.run_segments(grasp_and_place(kin, world.arm_state().q_rad, grasp, place))
+    assert rep.completed, rep.reason
+    world.step(0.5)
+    p1 = world.object_pose(box.name)[0]
+    assert np.linalg.norm(p1[:2] - target) < 0.02
+
+
+def test_scripted_push_moves_the_object_along(arm_world):
+    world, box, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    p0 = world.object_pose(box.name)[0]
+    direction = np.array([0.6, 0.8])
+    start = p0[:2] - direction * 0.07
+    end = p0[:2] + direction * 0.06
+    assert ctl.run_segments(push(kin, world.arm_state().q_rad, start, end, height_m=0.02)).completed
+    world.step(0.5)
+    moved = world.object_pose(box.name)[0][:2] - p0[:2]
+    assert moved @ direction > 0.04  # at least 4 cm along the push
+    assert abs(moved @ np.array([-0.8, 0.6])) < moved @ direction
+
+
+def _refuse(ctl, world, fn):
+    q_before = world.arm_state().q_rad.copy()
+    target_before = world.arm_state().target_q_rad.copy()
+    with pytest.raises(SafetyError):
+        fn()
+    world.step(0.5)
+    after = world.arm_state()
+    assert np.array_equal(after.target_q_rad, target_before)  # nothing was sent
+    assert np.abs(after.q_rad - q_before).max() < 1e-3
+
+
+def test_refused_commands_never_move_the_arm(arm_world):
+    world, _, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    q = world.arm_state().q_rad
+    bad_limit = q.copy()
+    bad_limit[1] = 2.5  # beyond joint 2's ±2.41
+    _refuse(ctl, world, lambda: ctl.command_joint_position(bad_limit, 10.0))
+    _refuse(ctl, world, lambda: ctl.command_joint_position(np.full(7, np.nan), 0.01))
+    too_fast = q.copy()
+    too_fast[0] += 0.1  # 10 rad/s over 10 ms
+    _refuse(ctl, world, lambda: ctl.command_joint_position(too_fast, 0.01))
+    # Below the table: IK to a TCP pose 5 cm under the table top, then command it slowly.
+    res = kin.ik(top_down_pose([0.1, 0.0, -0.05]), q)
+    assert res.success
+    _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)))
+    # Outside the workspace box.
+    narrow = ArmController(SimWorldArm(world), kin, SafetyLimits(workspace_max_m=(0.7, 0.75, 0.3)))
+    up = q.copy()
+    up[1] = 0.0  # arm straight up: the wrist far above 0.3 m
+    _refuse(narrow, world, lambda: narrow.execute(joint_move(q, up, kin.velocity_limits, 2 * kin.velocity_limits)))
+    with pytest.raises(SafetyError):
+        ctl.command_gripper(0.5)
+
+
+def test_watchdog_stops_a_running_trajectory(arm_world):
+    world, _, kin = arm_world
+    now = [0.0]
+    ctl = ArmController(SimWorldArm(world), kin, clock=lambda: now[0])
+    q0 = world.arm_state().q_rad
+    q1 = q0.copy()
+    q1[0] += 1.0
+    traj = joint_move(q0, q1, kin.velocity_limits * 0.5, kin.velocity_limits)
+    half = len(traj.q_rad) // 2
+    for k in range(1, half):  # a remote planner streams targets...
+        ctl.command_joint_position(traj.q_rad[k], 0.01)
+        now[0] += 0.01
+        world.step(0.01)
+        assert not ctl.tick()
+    now[0] += 0.3  # ...and then goes silent
+    assert ctl.tick()
+    world.step(1.0)
+    s = world.arm_state()
+    assert np.abs(s.dq_rad_s).max() < 0.05
+    assert abs(s.q_rad[0] - q0[0]) < 0.75 and abs(s.q_rad[0] - q1[0]) > 0.2  # stopped midway
+    with pytest.raises(SafetyError):  # after a stop the next step is checked against the measured position
+        ctl.command_joint_position(q1, 0.01)
+
+
+def test_estop_holds_until_cleared(arm_world):
+    world, _, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    q0 = world.arm_state().q_rad
+    q1 = q0.copy()
+    q1[0] += 0.5
+    traj = joint_move(q0, q1, kin.velocity_limits, 2 * kin.velocity_limits)
+    ticks = [0]
+
+    def press_at_20():
+        ticks[0] += 1
+        if ticks[0] == 20:
+            ctl.engage_estop("test button")
+        return None
+
+    rep = ctl.execute(traj, interrupt=press_at_20)
+    assert not rep.completed and "e-stop" in rep.reason
+    with pytest.raises(SafetyError, match="e-stop"):
+        ctl.execute(joint_move(world.arm_state().q_rad, q1, kin.velocity_limits, 2 * kin.velocity_limits))
+    ctl.clear_estop()
+    assert ctl.execute(joint_move(world.arm_state().q_rad, q1, kin.velocity_limits,
+                                  2 * kin.velocity_limits)).completed
