@@ -69,6 +69,16 @@ def arm_command(rig: str, arm_id: str = "gen3") -> str:
     return key(rig, "arm", arm_id, "command")
 
 
+def joint_target(rig: str, arm_id: str = "gen3") -> str:
+    """Safety-checked targets from the arm service to the arm hardware (the sim stands in for it)."""
+    return key(rig, "arm", arm_id, "joint_target")
+
+
+def hardware_state(rig: str, arm_id: str = "gen3") -> str:
+    """What the arm hardware (or the sim) measures, for the arm service."""
+    return key(rig, "arm", arm_id, "hardware_state")
+
+
 def arm_state(rig: str, arm_id: str = "gen3") -> str:
     return key(rig, "arm", arm_id, "state")
 

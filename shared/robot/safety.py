@@ -70,11 +70,11 @@ class SafetyMonitor:
         if pose.shape != (4, 4):
             raise SafetyError("pose must be 4×4")
         p = pose[:3, 3]
+        if p[2] < self.limits.table_z_m + self.limits.table_clearance_m:
+            raise SafetyError(f"target z = {p[2]:.3f} m is below the table plane")
         lo, hi = np.asarray(self.limits.workspace_min_m), np.asarray(self.limits.workspace_max_m)
         if np.any(p < lo) or np.any(p > hi):
             raise SafetyError(f"target {np.round(p, 3).tolist()} outside the workspace box")
-        if p[2] < self.limits.table_z_m + self.limits.table_clearance_m:
-            raise SafetyError(f"target z = {p[2]:.3f} m is below the table plane")
 
     def check_step(self, q_from, q_to, dt_s: float) -> None:
         """Velocity limit between two consecutive targets dt_s apart."""

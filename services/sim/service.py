@@ -1,0 +1,116 @@
+"""Sim service: owns physics and rendering of a task episode; publishes what real cameras and a real arm
+would (RgbdFrame per camera, ground-truth InstanceMasks labelled sim-oracle, the goal, the arm's measured
+state) and accepts the arm service's joint targets and gripper commands."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import threading
+import time
+
+import numpy as np
+
+from services.common import Heartbeats, stop_on_signals
+from shared import keys
+from shared.bus import Bus
+from shared.config import BusConfig, load
+from shared.messages import ArmCommand, ArmState, Goal, InstanceMasks, RgbdFrame
+
+log = logging.getLogger("d3f.sim")
+
+
+@dataclasses.dataclass
+class SimServiceConfig:
+    rig: str = "default"
+    arm_id: str = "gen3"
+    task: str = "rearrange"
+    seed: int = 0
+    goal_style: str = "same"
+    camera_rate_hz: float = 1.0
+    state_rate_hz: float = 50.0
+    depth_noise_std_m: float = 0.0
+    depth_hole_fraction: float = 0.0
+    publish_masks: bool = True
+    max_frame_sets: int = 0  # 0 = until stopped
+    bus: BusConfig = dataclasses.field(default_factory=BusConfig)
+
+
+def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
+    from services.sim.episode import build_episode_worlds
+    from services.sim.world import SimConfig
+
+    ep, world, goal = build_episode_worlds(cfg.task, cfg.seed, cfg.goal_style,
+                                           SimConfig(seed=cfg.seed, depth_noise_std_m=cfg.depth_noise_std_m,
+                                                     depth_hole_fraction=cfg.depth_hole_fraction))
+    own_bus = bus is None
+    bus = bus or Bus(cfg.bus, cfg.rig, "sim")
+    lock = threading.Lock()
+
+    def on_target(key, cmd: ArmCommand):
+        with lock:
+            if cmd.kind == "joint_position":
+                world.set_arm_target(cmd.joint_positions)
+            elif cmd.kind == "gripper":
+                world.set_gripper(cmd.gripper_opening_m)
+            else:
+                bus.report_error(key, f"the simulated arm takes joint_position and gripper targets, not {cmd.kind}")
+
+    bus.subscribe(keys.joint_target(cfg.rig, cfg.arm_id), on_target, expected=ArmCommand)
+    beats = Heartbeats(bus, "sim")
+    labels = [o.category for o in world.objects]
+    bus.publish(keys.goal(cfg.rig), Goal(rig=cfg.rig, seq=0, stamp_ns=time.time_ns(), camera_id="reference",
+                                         labels=labels, image=goal.image, intrinsics=goal.approx_intrinsics,
+                                         world_to_camera=goal.approx_world_to_camera))
+    sent, state_seq = 0, 0
+    next_frame = time.monotonic()
+    period = world.cfg.control_period_s
+    try:
+        while not stop.is_set():
+            t0 = time.monotonic()
+            with lock:
+                world.step(period)
+                s = world.arm_state()
+                flange = world.body_pose("end_effector_link")
+            state_seq += 1
+            if state_seq % max(1, int(round(1 / (cfg.state_rate_hz * period)))) == 0:
+                bus.publish(keys.hardware_state(cfg.rig, cfg.arm_id),
+                            ArmState(rig=cfg.rig, seq=state_seq, stamp_ns=time.time_ns(), arm_id=cfg.arm_id,
+                                     mode="sim", gripper_opening_m=s.gripper_opening_m, joint_positions=s.q_rad,
+                                     joint_velocities=s.dq_rad_s, flange_pose=flange))
+            if t0 >= next_frame:
+                next_frame = t0 + 1.0 / cfg.camera_rate_hz
+                with lock:
+                    rendered = world.render_all()
+                sent += 1
+                stamp = time.time_ns()
+                for i, r in enumerate(rendered):
+                    cam = str(i)
+                    bus.publish(keys.rgbd(cfg.rig, cam), RgbdFrame(
+                        rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=cam, color=r.color, depth=r.depth_m,
+                        intrinsics=r.intrinsics, world_to_camera=r.world_to_camera))
+                    if cfg.publish_masks:
+                        ids = np.unique(r.seg[r.seg > 0]).astype(np.int32)
+                        bus.publish(keys.masks(cfg.rig, cam), InstanceMasks(
+                            rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=cam, frame_seq=sent,
+                            backend="sim-oracle", labels=[labels[i - 1] for i in ids], label_map=r.seg,
+                            scores=np.ones(len(ids), np.float32), instance_ids=ids))
+                if cfg.max_frame_sets and sent >= cfg.max_frame_sets:
+                    break
+            stop.wait(max(0.0, period - (time.monotonic() - t0)))
+    finally:
+        beats.stop()
+        world.close()
+        if own_bus:
+            bus.close()
+    return sent
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="d3f service sim")
+    p.add_argument("--config", default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = p.parse_args(argv)
+    run(load(SimServiceConfig, args.config, args.set), stop_on_signals())
+    return 0
