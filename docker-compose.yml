@@ -1,11 +1,12 @@
-# The fusion pipeline over a Zenoh router. Build the image once (docker compose build), then
+# The pipeline over a Zenoh router. Build the image once (docker compose build), then
 #   docker compose up
-# Cameras replay a recorded dataset until the simulator and hardware camera services join.
+# The sim service stands in for the four cameras and the arm; for hardware, replace it with the camera
+# service and set the arm backend to kortex (deploy/arm.yaml).
 x-d3f: &d3f
   build: .
   image: d3fields:latest
   environment:
-    - D3F_BUS_MODE=client
+    - MUJOCO_GL=egl
   depends_on: [zenoh]
   restart: unless-stopped
 
@@ -16,11 +17,15 @@ services:
     ports: ["7447:7447"]
     restart: unless-stopped
 
-  camera:
+  sim:
     <<: *d3f
-    command: ["d3f", "service", "camera", "--config", "deploy/camera.yaml",
+    command: ["d3f", "service", "sim", "--config", "deploy/sim.yaml",
               "--set", "bus.mode=client", "--set", "bus.connect=[\"tcp/zenoh:7447\"]"]
-    volumes: ["./data:/data:ro"]
+
+  arm:
+    <<: *d3f
+    command: ["d3f", "service", "arm", "--config", "deploy/arm.yaml",
+              "--set", "bus.mode=client", "--set", "bus.connect=[\"tcp/zenoh:7447\"]"]
 
   fusion:
     <<: *d3f

@@ -172,11 +172,49 @@ def bench_keypoints(views, segs, repeats: int = 3) -> dict:
             "evaluation_ratio": dense / max(res.evaluated_points, 1)}
 
 
+def bench_sim(quick: bool = False) -> dict:
+    """Physics, 4-camera rendering and IK timings of the simulated tabletop."""
+    from services.sim.tasks import apply_state, make_episode
+    from services.sim.world import SimConfig, SimWorld
+    from shared.robot.kinematics import Gen3Kinematics
+
+    ep = make_episode("rearrange", 0)
+    world = SimWorld(SimConfig(), ep.objects)
+    apply_state(world, ep.start)
+    n_steps = 200 if quick else 1000
+    t0 = time.perf_counter()
+    world.step(n_steps * world.model.opt.timestep)
+    physics = n_steps / (time.perf_counter() - t0)
+    world.render_all()  # renderer warm-up
+    sets = 2 if quick else 5
+    t0 = time.perf_counter()
+    for _ in range(sets):
+        world.step(world.cfg.control_period_s)
+        world.render_all()
+    frame_sets = sets / (time.perf_counter() - t0)
+    kin = Gen3Kinematics(base_to_world=world.base_transform)
+    home = np.asarray(world.cfg.home_q_rad)
+    rng = np.random.default_rng(0)
+    times, ok = [], 0
+    for _ in range(50 if quick else 300):
+        target = kin.fk(np.clip(home + rng.normal(0, 0.5, 7), kin.lower, kin.upper))
+        t0 = time.perf_counter()
+        res = kin.ik(target, home)
+        times.append(time.perf_counter() - t0)
+        ok += res.success
+    world.close()
+    return {"physics_steps_per_s": physics, "timestep_s": world.model.opt.timestep,
+            "frame_sets_per_s_4x640x480_rgb_depth_seg": frame_sets, "ik_median_ms": float(np.median(times)) * 1e3,
+            "ik_p99_ms": float(np.percentile(times, 99)) * 1e3, "ik_success_rate": ok / len(times)}
+
+
 def run(suite: str, quick: bool = False) -> dict:
     results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
     if suite in ("fusion", "all"):
         results["fusion"] = bench_fusion(quick)
+    if suite in ("sim", "all"):
+        results["sim"] = bench_sim(quick)
     return results
 
 
@@ -202,3 +240,10 @@ def print_results(results: dict) -> None:
         print(f"keypoints: {k['per_instance']} per instance for {k['instances']} instances in {k['seconds']:.3f} s, "
               f"{k['evaluated_points']:,} field evaluations vs {k['dense_1mm_grid_points']:,} for a dense 1 mm grid "
               f"({k['evaluation_ratio']:.0f}× fewer)")
+    sim = results.get("sim")
+    if sim:
+        print(f"\nsim: physics {sim['physics_steps_per_s']:,.0f} steps/s (dt {sim['timestep_s']} s); step + render of "
+              f"4 cameras at 640×480 (RGB, depth, segmentation): {sim['frame_sets_per_s_4x640x480_rgb_depth_seg']:.2f} "
+              f"frame sets/s")
+        print(f"IK: median {sim['ik_median_ms']:.2f} ms, p99 {sim['ik_p99_ms']:.1f} ms, "
+              f"{sim['ik_success_rate'] * 100:.1f} % of random reachable targets")

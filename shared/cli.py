@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the whole pipeline on the built-in scene")
     p.add_argument("--out", default="outputs/demo")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scene", choices=["sim", "synth"], default="sim",
+                   help="sim: a MuJoCo task episode (default); synth: the ray-cast synthetic scene")
+    p.add_argument("--task", default="rearrange", choices=["rearrange", "push", "debris", "mug-upright"])
 
     p = sub.add_parser("sim", help="simulated tabletop: render task episodes")
     simsub = p.add_subparsers(dest="sim_command", required=True)
@@ -70,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("args", nargs=argparse.REMAINDER, help="--config FILE and --set key=value overrides")
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
-    p.add_argument("suite", choices=["fusion", "all"])
+    p.add_argument("suite", choices=["fusion", "sim", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     return parser
@@ -107,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.out}: {len(scene.cameras)} cameras, {scene.num_instances} objects, "
                   f"ground truth in {args.out}/scene.json")
         elif args.command == "demo":
-            res = workflows.demo(args.out, args.seed)
+            res = workflows.demo(args.out, args.seed, args.scene, args.task)
             print("demo outputs:")
             for k, v in res.items():
                 print(f"  {k}: {v}")

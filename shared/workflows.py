@@ -113,27 +113,45 @@ def surface_points(views: list[View], stride: int = 2) -> np.ndarray:
     return np.concatenate(pts).astype(np.float32)
 
 
-def demo(out_dir: str | Path, seed: int = 0, num_objects: int = 3) -> dict:
-    """Synthetic 4-view scene → fused field, keypoints, meshes and a rerun recording under out_dir."""
+def demo(out_dir: str | Path, seed: int = 0, scene: str = "sim", task: str = "rearrange") -> dict:
+    """The pipeline on a built-in scene: a simulated task episode (MuJoCo, 4 RGB-D cameras; default) or the
+    ray-cast synthetic scene → fused field, keypoints, meshes and a rerun recording under out_dir."""
     from shared.core.keypoints import extract_keypoints
     from shared.core.mesh import extract_mesh, instance_colors, vertex_colors, write_ply
-    from shared.core.synth import SynthScene
     from shared.viz import write_recording
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = SynthScene.random(seed, num_objects)
-    scene.write(out / "scene")
-    log.info("synthetic scene with %d objects written to %s", num_objects, out / "scene")
+    truth_sdf = None
+    if scene == "sim":
+        from services.sim.episode import render_episode
+
+        render_episode(task, seed, 1, out / "scene")
+        bounds = np.array([[-0.3, 0.35], [-0.35, 0.35], [0.0, 0.25]])
+    elif scene == "synth":
+        from shared.core.synth import SynthScene
+
+        synth = SynthScene.random(seed, 3)
+        synth.write(out / "scene")
+        truth_sdf = synth.sdf
+        bounds = np.array([[-0.4, 0.4], [-0.35, 0.35], [0.0, 0.2]])
+    else:
+        raise ValueError(f"unknown demo scene {scene!r}: sim or synth")
+    log.info("%s scene written to %s", scene, out / "scene")
     frame = load_frame(out / "scene", 0, need_masks=True)
-    bounds = np.array([[-0.4, 0.4], [-0.35, 0.35], [0.0, 0.2]])
     kp = extract_keypoints(frame.field, bounds, per_instance=100, masks=frame.masks, feature_layer="color")
     np.savez(out / "keypoints.npz", points=kp.points, instance=kp.instance, feats=kp.feats)
-    err = np.abs(scene.sdf(kp.points))
-    log.info("keypoints: %d (%s per instance), median |true sdf| %.2f mm", len(kp.points),
-             np.bincount(kp.instance)[1:].tolist(), float(np.median(err)) * 1000)
-    verts, faces = extract_mesh(frame.field, [[-0.45, 0.45], [-0.4, 0.4], [-0.02, 0.2]], 0.004)
+    fused_d = frame.field.evaluate(kp.points).dist.abs().numpy()
+    result = {"scene": out / "scene", "keypoints": out / "keypoints.npz"}
+    stats = {"keypoints_per_instance": np.bincount(kp.instance, minlength=frame.num_instances + 1)[1:].tolist(),
+             "median_keypoint_abs_d_mm": float(np.median(fused_d)) * 1000 if len(fused_d) else None}
+    if truth_sdf is not None and len(kp.points):
+        stats["median_keypoint_true_sdf_mm"] = float(np.median(np.abs(truth_sdf(kp.points)))) * 1000
+    log.info("keypoints: %s", stats)
+    mesh_bounds = bounds.copy()
+    mesh_bounds[2, 0] = -0.02
+    verts, faces = extract_mesh(frame.field, mesh_bounds, 0.004)
     write_ply(out / "mesh_instance.ply", verts, faces, vertex_colors(frame.field, verts, "instance"))
     write_ply(out / "mesh_color.ply", verts, faces, vertex_colors(frame.field, verts, "color"))
     pts = surface_points(frame.views, stride=3)
@@ -144,7 +162,7 @@ def demo(out_dir: str | Path, seed: int = 0, num_objects: int = 3) -> dict:
                           {"points_by_instance": (pts, instance_colors(probs.argmax(1))),
                            "points_by_color": (pts, (np.clip(rgb, 0, 1) * 255).astype(np.uint8))},
                           keypoints=(kp.points, kp.instance))
-    result = {"scene": out / "scene", "keypoints": out / "keypoints.npz", "mesh_instance": out / "mesh_instance.ply",
-              "mesh_color": out / "mesh_color.ply", "recording": rrd, "seconds": time.perf_counter() - t0,
-              "median_keypoint_sdf_mm": float(np.median(err)) * 1000, "mesh_vertices": len(verts)}
+    result.update({"mesh_instance": out / "mesh_instance.ply", "mesh_color": out / "mesh_color.ply",
+                   "recording": rrd, "mesh_vertices": len(verts), **stats,
+                   "seconds": round(time.perf_counter() - t0, 2)})
     return result

@@ -77,3 +77,30 @@ def test_demo_writes_every_output(tmp_path):
     for name in ("keypoints.npz", "mesh_instance.ply", "mesh_color.ply", "demo.rrd"):
         assert (out / name).stat().st_size > 1000, name
     assert (out / "demo.rrd").read_bytes()[:4] == b"RRF2"
+
+
+def test_demo_on_the_synthetic_scene(tmp_path):
+    out = tmp_path / "demo_synth"
+    assert main(["demo", "--scene", "synth", "--out", str(out)]) == 0
+    k = np.load(out / "keypoints.npz")
+    assert np.bincount(k["instance"]).tolist() == [0, 100, 100, 100]
+
+
+def test_sim_render_writes_frames_and_goal(tmp_path):
+    import json
+
+    from shared.core.datasets import load_d3fields_frame
+
+    out = tmp_path / "ep"
+    assert main(["sim", "render", "--task", "push", "--seed", "2", "--steps", "2", "--style", "sketch",
+                 "--out", str(out)]) == 0
+    views, segs = load_d3fields_frame(out, 1, with_seg=True)
+    assert len(views) == 4 and all(s is not None and s.max() >= 1 for s in segs)
+    meta = json.loads((out / "task.json").read_text())
+    assert meta["task"] == "push" and meta["style"] == "sketch" and len(meta["objects"]) == 1
+    for name in ("color.png", "seg.png", "camera_params.npy", "camera_extrinsics.npy"):
+        assert (out / "goal" / name).is_file()
+    # The fusion tools work on simulated episodes as they are.
+    assert main(["keypoints", "--data", str(out), "--time", "0", "--bounds", "-0.3", "0.35", "-0.35", "0.35",
+                 "0", "0.25", "--per-instance", "20", "--out", str(tmp_path / "k.npz")]) == 0
+    assert np.bincount(np.load(tmp_path / "k.npz")["instance"]).tolist() == [0, 20]

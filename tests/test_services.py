@@ -37,6 +37,15 @@ def test_assembler_completes_and_bounds_memory():
     assert not a.add(1, "0", "rgbd", "late")  # older than a completed set
 
 
+def test_every_deploy_config_loads():
+    from services.arm.service import ArmServiceConfig
+    from services.sim.service import SimServiceConfig
+
+    assert load(SimServiceConfig, "deploy/sim.yaml").task == "rearrange"
+    arm = load(ArmServiceConfig, "deploy/arm.yaml")
+    assert arm.backend["type"] == "sim" and arm.limits["table_z_m"] == 0.0
+
+
 def test_configs_load_from_deploy():
     cam = load(CameraServiceConfig, "deploy/camera.yaml", ["backend.seed=5"])
     assert cam.backend == {"type": "synth", "seed": 5, "objects": 3}
