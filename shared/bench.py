@@ -208,6 +208,61 @@ def bench_sim(quick: bool = False) -> dict:
             "ik_p99_ms": float(np.percentile(times, 99)) * 1e3, "ik_success_rate": ok / len(times)}
 
 
+def bench_perception(quick: bool = False) -> dict:
+    """Images/s of the feature backends (DINOv2 with random weights of the real ViT-S/14 and ViT-L/14 sizes)
+    and the time of fusion + cross-view consensus for a simulated frame set."""
+    import tempfile
+
+    from shared.perception.features import ClassicalFeatures, Dinov2Features
+
+    _, views, segs = bench_scene()
+    img = views[0].color
+    out: dict = {"image": list(img.shape[:2])}
+    t, _, _ = measure(lambda: ClassicalFeatures().extract(img), 1 if quick else 3)
+    out["classical_images_per_s"] = 1 / t
+    from transformers import Dinov2Config, Dinov2Model
+
+    sizes = {"vit_s14": dict(hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536),
+             "vit_l14": dict(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096)}
+    for name, cfg in sizes.items():
+        with tempfile.TemporaryDirectory() as d:
+            torch.manual_seed(0)
+            Dinov2Model(Dinov2Config(**cfg)).save_pretrained(d)
+            backend = Dinov2Features(d)
+            t, _, res = measure(lambda: backend.extract(img), 1)
+            out[f"dinov2_{name}_images_per_s"] = 1 / t
+            out[f"dinov2_{name}_map"] = list(res.feats.shape)
+            del backend
+    out["mask_consensus"] = bench_consensus(views, segs, quick)
+    return out
+
+
+def bench_consensus(views, segs, quick: bool = False) -> dict:
+    from shared.perception.consensus import merge_views
+    from shared.perception.masks import GeometryMasks, MaskResult
+
+    rng = np.random.default_rng(0)
+    n = int(max(s.max() for s in segs))
+    per_view = []
+    for s in segs:
+        lut = np.concatenate([[0], rng.permutation(np.arange(1, n + 1))])
+        per_view.append(MaskResult(lut[s].astype(np.int32), ["obj"] * n, np.ones(n, np.float32)))
+    reps = 1 if quick else 3
+    t_merge, _, _ = measure(lambda: merge_views(views, per_view), reps)
+    t_geo, _, _ = measure(lambda: GeometryMasks().segment_views(views), reps)
+
+    def fuse_and_keypoints():
+        from shared.core.keypoints import extract_keypoints
+        from shared.workflows import masks_from_segmentation
+
+        masks, _ = masks_from_segmentation([r.label_map for r in merge_views(views, per_view)])
+        field = DescriptorField(views)
+        return extract_keypoints(field, np.array([[-0.4, 0.4], [-0.35, 0.35], [0.0, 0.2]]), 100, masks=masks)
+
+    t_all, _, _ = measure(fuse_and_keypoints, reps)
+    return {"consensus_s": t_merge, "geometry_masks_s": t_geo, "consensus_fusion_keypoints_s": t_all}
+
+
 def run(suite: str, quick: bool = False) -> dict:
     results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
@@ -215,6 +270,8 @@ def run(suite: str, quick: bool = False) -> dict:
         results["fusion"] = bench_fusion(quick)
     if suite in ("sim", "all"):
         results["sim"] = bench_sim(quick)
+    if suite in ("perception", "all"):
+        results["perception"] = bench_perception(quick)
     return results
 
 
@@ -247,3 +304,12 @@ def print_results(results: dict) -> None:
               f"frame sets/s")
         print(f"IK: median {sim['ik_median_ms']:.2f} ms, p99 {sim['ik_p99_ms']:.1f} ms, "
               f"{sim['ik_success_rate'] * 100:.1f} % of random reachable targets")
+    per = results.get("perception")
+    if per:
+        print(f"\nperception on {per['image'][0]}×{per['image'][1]}: classical {per['classical_images_per_s']:.2f} "
+              f"images/s; DINOv2 ViT-S/14 {per['dinov2_vit_s14_images_per_s']:.3f} images/s, ViT-L/14 "
+              f"{per['dinov2_vit_l14_images_per_s']:.3f} images/s (random weights, maps "
+              f"{per['dinov2_vit_l14_map']})")
+        mc = per["mask_consensus"]
+        print(f"masks: cross-view consensus {mc['consensus_s']:.3f} s, geometry backend {mc['geometry_masks_s']:.3f} s, "
+              f"consensus + fusion + keypoints {mc['consensus_fusion_keypoints_s']:.3f} s per 4-view frame set")

@@ -43,6 +43,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--color", choices=["instance", "color"], default="instance")
     p.add_argument("--out", required=True)
 
+    p = sub.add_parser("features", help="dense descriptors of one image")
+    p.add_argument("--backend", choices=["classical", "dinov2"], default="classical")
+    p.add_argument("--weights", default=None, help="local Hugging Face-format model directory (dinov2)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--image", required=True)
+    p.add_argument("--out", required=True, help="output .npz with feats (h, w, C) and scale")
+
+    p = sub.add_parser("masks", help="instance masks of one frame, consistent across views")
+    p.add_argument("--backend", choices=["geometry", "grounded-sam", "sim-oracle"], default="geometry")
+    p.add_argument("--weights", default=None,
+                   help="grounded-sam: DIR holding grounding-dino/ and sam/ model directories")
+    p.add_argument("--queries", default="", help="comma-separated text queries, e.g. mug,fork")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--data", required=True)
+    p.add_argument("--time", type=int, required=True)
+    p.add_argument("--out", required=True, help="output .npz: label_maps (K, H, W), labels, scores")
+
     p = sub.add_parser("synth", help="write a synthetic 4-camera tabletop scene in the D³Fields layout")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
@@ -73,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("args", nargs=argparse.REMAINDER, help="--config FILE and --set key=value overrides")
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
-    p.add_argument("suite", choices=["fusion", "sim", "all"])
+    p.add_argument("suite", choices=["fusion", "sim", "perception", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     return parser
@@ -102,6 +119,14 @@ def main(argv: list[str] | None = None) -> int:
             verts, faces = workflows.mesh(args.data, args.time, args.bounds, args.out, args.voxel, args.color,
                                           args.mu)
             print(f"{args.out}: {len(verts)} vertices, {len(faces)} faces")
+        elif args.command == "features":
+            out = workflows.features(args.backend, args.image, args.out, args.weights, args.device)
+            print(f"{args.out}: feats {out['feats'].shape} {out['feats'].dtype}, scale {out['scale']:.3f}")
+        elif args.command == "masks":
+            out = workflows.masks(args.backend, args.data, args.time, args.out, args.queries, args.weights,
+                                  args.device)
+            print(f"{args.out}: {len(out['labels'])} instances {[str(x) for x in out['labels']]} over "
+                  f"{out['label_maps'].shape[0]} cameras")
         elif args.command == "synth":
             from shared.core.synth import SynthScene
 

@@ -46,6 +46,43 @@ def load_frame(data: str | Path, time_index: int, mu: float = DEFAULT_MU_M, need
     return LoadedFrame(views, field, masks, num)
 
 
+def features(backend: str, image_path, out_path, weights=None, device: str = "cpu") -> dict:
+    import cv2
+
+    from shared.perception.features import make_feature_backend
+
+    bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"{image_path}: not a readable image")
+    spec = {"type": backend}
+    if backend == "dinov2":
+        spec.update(weights=weights, device=device)
+    res = make_feature_backend(spec).extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    out = {"feats": res.feats, "scale": np.float64(res.scale)}
+    np.savez(out_path, **out)
+    return out
+
+
+def masks(backend: str, data, time_index: int, out_path, queries: str = "", weights=None,
+          device: str = "cpu") -> dict:
+    from shared.perception.masks import make_mask_backend
+
+    views, segs = load_d3fields_frame(data, time_index, with_seg=True)
+    spec: dict = {"type": backend}
+    if backend == "grounded-sam":
+        root = Path(weights) if weights else None
+        spec.update(grounding_dino=root / "grounding-dino" if root else None, sam=root / "sam" if root else None,
+                    device=device)
+    qs = [q.strip() for q in queries.split(",") if q.strip()]
+    results = make_mask_backend(spec).segment_views(views, qs, seg=segs)
+    out = {"label_maps": np.stack([r.label_map for r in results]),
+           "labels": np.array(results[0].labels if results else [], dtype=str),
+           "scores": results[0].scores if results else np.zeros(0, np.float32),
+           "backend": np.array(backend)}
+    np.savez(out_path, **out)
+    return out
+
+
 def parse_bounds(values) -> np.ndarray:
     b = np.asarray(values, dtype=np.float64)
     if b.shape != (6,):

@@ -1,0 +1,279 @@
+"""Perception backends: tiny random transformers models built from configs (no network), the weight-free
+backends, consistency across views and over time on simulated scenes, and real-data correspondence."""
+
+
+import numpy as np
+import pytest
+import torch
+
+from shared.core.fusion import View
+from shared.perception.features import ClassicalFeatures, Dinov2Features, make_feature_backend
+from shared.perception.masks import GeometryMasks, MaskResult, SimOracleMasks, make_mask_backend
+
+RNG_IMAGE = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+
+
+# -- tiny models ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_dinov2(tmp_path_factory):
+    from transformers import Dinov2Config, Dinov2Model
+
+    d = tmp_path_factory.mktemp("dinov2")
+    Dinov2Model(Dinov2Config(hidden_size=48, num_hidden_layers=2, num_attention_heads=3,
+                             intermediate_size=96)).save_pretrained(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def tiny_grounded_sam(tmp_path_factory):
+    from transformers import (BertConfig, BertTokenizerFast, GroundingDinoConfig, GroundingDinoForObjectDetection,
+                              GroundingDinoImageProcessor, GroundingDinoProcessor, SamConfig, SamImageProcessor,
+                              SamMaskDecoderConfig, SamModel, SamProcessor, SamPromptEncoderConfig,
+                              SamVisionConfig, SwinConfig)
+
+    root = tmp_path_factory.mktemp("gsam")
+    gd, sam = root / "grounding-dino", root / "sam"
+    gd.mkdir()
+    vocab = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "mug", "fork", "box", "shoe"]
+    (gd / "vocab.txt").write_text("\n".join(vocab) + "\n")
+    tok = BertTokenizerFast(vocab_file=str(gd / "vocab.txt"))
+    cfg = GroundingDinoConfig(
+        backbone_config=SwinConfig(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 1, 1, 1], window_size=4,
+                                   out_indices=[2, 3, 4], image_size=64),
+        use_timm_backbone=False,
+        text_config=BertConfig(vocab_size=len(vocab), hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                               intermediate_size=64, max_position_embeddings=64),
+        d_model=32, encoder_layers=1, decoder_layers=2, encoder_attention_heads=2, decoder_attention_heads=2,
+        encoder_ffn_dim=64, decoder_ffn_dim=64, num_queries=20, num_feature_levels=3, encoder_n_points=2,
+        decoder_n_points=2, max_text_len=32)
+    GroundingDinoForObjectDetection(cfg).save_pretrained(gd)
+    GroundingDinoProcessor(image_processor=GroundingDinoImageProcessor(size={"shortest_edge": 96,
+                                                                            "longest_edge": 128}),
+                           tokenizer=tok).save_pretrained(gd)
+    vc = SamVisionConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, image_size=64, patch_size=16,
+                         output_channels=32, global_attn_indexes=[1], mlp_dim=64, window_size=2, num_pos_feats=16)
+    pc = SamPromptEncoderConfig(hidden_size=32, image_size=64, patch_size=16, mask_input_channels=4)
+    mc = SamMaskDecoderConfig(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, mlp_dim=64,
+                              iou_head_hidden_dim=32)
+    SamModel(SamConfig(vision_config=vc, prompt_encoder_config=pc, mask_decoder_config=mc)).save_pretrained(sam)
+    SamProcessor(image_processor=SamImageProcessor(size={"longest_edge": 64},
+                                                   pad_size={"height": 64, "width": 64})).save_pretrained(sam)
+    return gd, sam
+
+
+def test_dinov2_backend_from_a_local_directory(tiny_dinov2):
+    fb = make_feature_backend({"type": "dinov2", "weights": str(tiny_dinov2)})
+    img = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    res = fb.extract(img)
+    assert res.feats.shape == (48, 64, 48)  # H/10 × W/10 patch grid, C = hidden size
+    assert res.feats.dtype == np.float32 and np.isfinite(res.feats).all()
+    assert res.scale == pytest.approx(639 / 63)
+    assert fb.model.device.type == "cpu" and fb.dtype == torch.float32  # half precision only on GPUs
+    # Preprocessing really is ImageNet-normalised RGB: swapping channels changes the features.
+    assert not np.allclose(fb.extract(img[..., ::-1].copy()).feats, res.feats)
+
+
+def test_dinov2_missing_directory_error(tmp_path):
+    with pytest.raises(FileNotFoundError) as err:
+        Dinov2Features(str(tmp_path / "nowhere"))
+    msg = str(err.value)
+    assert "nowhere" in msg and "huggingface-cli download facebook/dinov2" in msg
+    with pytest.raises(FileNotFoundError, match="none was given"):
+        Dinov2Features(None)
+
+
+def test_grounded_sam_backend(tiny_grounded_sam):
+    gd, sam = tiny_grounded_sam
+    backend = make_mask_backend({"type": "grounded-sam", "grounding_dino": str(gd), "sam": str(sam),
+                                 "box_threshold": {"mug": 0.0, "fork": 0.0}, "text_threshold": 0.0})
+    boxes, qidx, scores, queries = backend.detect(RNG_IMAGE, ["mug", "fork"])
+    assert queries == ["mug", "fork"] and len(boxes) >= 1
+    assert np.all(boxes[:, 0] <= boxes[:, 2]) and np.all(boxes[:, 2] <= 159) and set(qidx) <= {0, 1}
+    res = backend.segment(RNG_IMAGE, ["mug", "fork"])
+    m = res.num_instances
+    assert res.label_map.shape == (120, 160) and res.label_map.dtype == np.int32
+    assert res.probs.shape == (m + 1, 120, 160) and set(res.labels) <= {"mug", "fork"}
+    assert res.label_map.max() <= m and len(res.scores) == m
+    # A threshold nothing passes gives an empty, well-formed result.
+    strict = make_mask_backend({"type": "grounded-sam", "grounding_dino": str(gd), "sam": str(sam),
+                                "box_threshold": 1.01})
+    empty = strict.segment(RNG_IMAGE, ["mug"])
+    assert empty.num_instances == 0 and not empty.label_map.any()
+
+
+def test_grounded_sam_missing_weights(tmp_path):
+    with pytest.raises(FileNotFoundError, match="Grounding-DINO"):
+        make_mask_backend({"type": "grounded-sam", "grounding_dino": str(tmp_path), "sam": str(tmp_path)})
+
+
+def test_sam2_tracker_reports_what_it_needs(tmp_path):
+    from shared.perception.tracking import Sam2Tracker
+
+    with pytest.raises(FileNotFoundError, match="SAM2"):
+        Sam2Tracker(str(tmp_path))
+    (tmp_path / "config.json").write_text("{}")
+    try:
+        import torchvision  # noqa: F401
+    except ImportError:
+        with pytest.raises(RuntimeError, match="torchvision"):
+            Sam2Tracker(str(tmp_path))
+
+
+def test_classical_features():
+    fb = ClassicalFeatures()
+    res = fb.extract(RNG_IMAGE)
+    assert res.feats.shape == (30, 40, fb.channels) and 32 <= fb.channels <= 64
+    np.testing.assert_allclose(np.linalg.norm(res.feats, axis=2), 1.0, atol=1e-4)
+    with pytest.raises(ValueError, match="RGB uint8"):
+        fb.extract(np.zeros((50, 50), np.uint8))
+
+
+# -- consistency on simulated scenes -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sim_views():
+    pytest.importorskip("mujoco")
+    from services.sim.tasks import apply_state, make_episode
+    from services.sim.world import SimConfig, SimWorld
+
+    scenes = []
+    for seed in (5, 11):
+        ep = make_episode("rearrange", seed)
+        world = SimWorld(SimConfig(), ep.objects)
+        apply_state(world, ep.start)
+        rendered = world.render_all()
+        views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color, str(i)) for i, r in enumerate(rendered)]
+        scenes.append((ep, views, [r.seg for r in rendered]))
+        world.close()
+    return scenes
+
+
+def assert_consistent(results, segs, num_objects, min_purity=0.75):
+    """Every object: one predicted id, the same in every view that sees it; different objects, different ids."""
+    ids = {}
+    for g in range(1, num_objects + 1):
+        seen = []
+        for res, s in zip(results, segs):
+            px = s == g
+            if px.sum() < 200:
+                continue
+            vals, counts = np.unique(res.label_map[px], return_counts=True)
+            assert vals[counts.argmax()] != 0, f"object {g} unlabelled"
+            assert counts.max() / px.sum() >= min_purity
+            seen.append(int(vals[counts.argmax()]))
+        assert len(set(seen)) == 1, f"object {g} has ids {seen} across views"
+        ids[g] = seen[0]
+    assert len(set(ids.values())) == len(ids)
+
+
+@pytest.mark.parametrize("backend", ["geometry", "sim-oracle"])
+def test_masks_consistent_across_views(sim_views, backend):
+    for ep, views, segs in sim_views:
+        assert 2 <= len(ep.objects) <= 5
+        results = make_mask_backend(backend).segment_views(views, seg=segs)
+        assert_consistent(results, segs, len(ep.objects))
+
+
+def test_consensus_merges_per_view_ids(sim_views):
+    from shared.perception.consensus import merge_views
+
+    ep, views, segs = sim_views[0]
+    rng = np.random.default_rng(0)
+    per_view = []
+    n = len(ep.objects)
+    for s in segs:  # every view numbers the objects its own way, as a per-image model would
+        lut = np.concatenate([[0], rng.permutation(np.arange(1, n + 1))])
+        per_view.append(MaskResult(lut[s].astype(np.int32), ["thing"] * n, np.ones(n, np.float32)))
+    merged = merge_views(views, per_view)
+    assert_consistent(merged, segs, n, min_purity=0.95)
+    assert len(merged[0].labels) == n
+
+
+def test_geometry_labels_from_prototypes(sim_views):
+    ep, views, segs = sim_views[0]
+    fb = ClassicalFeatures()
+    feats = [fb.extract(v.color).feats for v in views]
+    # Prototypes: the mean descriptor of two objects in view 0.
+    protos = {}
+    for g in (1, 2):
+        rows, cols = np.nonzero(segs[0] == g)
+        fr = np.rint(rows / 479 * (feats[0].shape[0] - 1)).astype(int)
+        fc = np.rint(cols / 639 * (feats[0].shape[1] - 1)).astype(int)
+        protos[f"obj{g}"] = feats[0][fr, fc].mean(0)
+    results = GeometryMasks().segment_views(views, prototypes=protos, features=feats)
+    for g in (1, 2):
+        vals, counts = np.unique(results[0].label_map[segs[0] == g], return_counts=True)
+        assert results[0].labels[vals[counts.argmax()] - 1] == f"obj{g}"
+
+
+def test_sim_oracle_needs_segmentation(sim_views):
+    _, views, _ = sim_views[0]
+    with pytest.raises(ValueError, match="segmentation"):
+        SimOracleMasks().segment_views(views)
+
+
+def test_ids_stay_fixed_while_objects_move():
+    pytest.importorskip("mujoco")
+    from services.sim.tasks import apply_state, make_episode
+    from services.sim.world import SimConfig, SimWorld
+    from shared.perception.tracking import IdTracker
+
+    ep = make_episode("rearrange", 5)
+    world = SimWorld(SimConfig(), ep.objects)
+    apply_state(world, ep.start)
+    tracker = IdTracker()
+    first_ids = None
+    geometry = GeometryMasks()
+    for step in range(6):
+        # Every object slides 1.5 cm per frame; the geometry backend numbers clusters afresh each time.
+        for k, o in enumerate(world.objects):
+            pos, quat = world.object_pose(o.name)
+            world.set_object_pose(o.name, pos + [0.015 * np.cos(k), 0.015 * np.sin(k), 0], quat)
+        world.forward()
+        rendered = world.render_all()
+        views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color, str(i)) for i, r in enumerate(rendered)]
+        segs = [r.seg for r in rendered]
+        results = tracker.update(views, geometry.segment_views(views))
+        ids = {}
+        for g in range(1, len(ep.objects) + 1):
+            vals, counts = np.unique(np.concatenate([r.label_map[s == g] for r, s in zip(results, segs)]),
+                                     return_counts=True)
+            ids[g] = int(vals[counts.argmax()])
+        if first_ids is None:
+            first_ids = ids
+        assert ids == first_ids, f"frame {step}: {ids} vs {first_ids}"
+    world.close()
+
+
+# -- real data ----------------------------------------------------------------------------------------------------
+@pytest.mark.realdata
+def test_classical_correspondence_on_7scenes(seven_scenes):
+    """Keypoints of frame 0 matched into frame 10 by Eq. 9 with classical descriptors; true positions from
+    the known poses and depth. Measured: 52 % within 10 px (36 % within 5, 66 % within 20, 84 % within 50)."""
+    from shared.core.correspondence import correspond
+    from shared.core.datasets import load_7scenes_frames
+
+    a, b = load_7scenes_frames(seven_scenes, [0, 10])
+    fb = ClassicalFeatures(stride=4)
+    fa, fbm = fb.extract(a.color).feats, fb.extract(b.color).feats
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(a.depth_m > 0)
+    pick = rng.choice(len(rows), 3000, replace=False)
+    r, c = rows[pick], cols[pick]
+    z = a.depth_m[r, c]
+    k = a.intrinsics
+    cam = np.stack([(c - k[0, 2]) / k[0, 0] * z, (r - k[1, 2]) / k[1, 1] * z, z], 1)
+    c2w = np.linalg.inv(a.world_to_camera)
+    world = cam @ c2w[:3, :3].T + c2w[:3, 3]
+    cb = world @ b.world_to_camera[:3, :3].T + b.world_to_camera[:3, 3]
+    uv = cb @ b.intrinsics.T
+    uv = uv[:, :2] / uv[:, 2:]
+    inside = (cb[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= 639) & (uv[:, 1] >= 0) & (uv[:, 1] <= 479)
+    depth_b = np.zeros(len(uv))
+    depth_b[inside] = b.depth_m[np.rint(uv[inside, 1]).astype(int), np.rint(uv[inside, 0]).astype(int)]
+    visible = inside & (depth_b > 0) & (np.abs(depth_b - cb[:, 2]) < 0.05)
+    fr = np.rint(r / 479 * (fa.shape[0] - 1)).astype(int)
+    fc = np.rint(c / 639 * (fa.shape[1] - 1)).astype(int)
+    pred, _ = correspond(fbm, fa[fr, fc][visible], (480, 640), s=200.0)
+    err = np.linalg.norm(pred - uv[visible], axis=1)
+    assert visible.sum() > 1500
+    assert (err <= 10).mean() >= 0.4
