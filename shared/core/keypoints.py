@@ -150,6 +150,11 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
             fused = field.evaluate(cand, layers=(MASK_LAYER,)).layers[MASK_LAYER].float()
             cand = cand[(own.argmax(1) == inst) & (own[:, inst] > 0.5)
                         & (fused.argmax(1) == inst) & (fused[:, inst] > prob_thresh)]
+            # The band collapses onto the surface: keep one point per final-step voxel.
+            cells = torch.floor(cand / final_step_m).long() + (1 << 20)
+            key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+            _, first = np.unique(key.numpy(), return_index=True)
+            cand = cand[torch.from_numpy(np.sort(first))]
         candidates[inst] = int(cand.shape[0])
         chosen = cand[farthest_point_sampling(cand, per_instance)]
         all_pts.append(chosen)
