@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import logging
 import signal
 import threading
 import time
 
+import numpy as np
+
 from shared import keys
 from shared.bus import Bus
-from shared.messages import Heartbeat
+from shared.config import load
+from shared.messages import Heartbeat, InstanceMasks, RgbdFrame
 
 log = logging.getLogger(__name__)
 
@@ -51,3 +55,31 @@ def stop_on_signals() -> threading.Event:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
     return stop
+
+
+def publish_frame(bus: Bus, rig: str, seq: int, stamp_ns: int, camera_id: str, color, depth_m, intrinsics,
+                  world_to_camera, seg=None, labels: dict | None = None) -> None:
+    """One camera's RgbdFrame and, for simulated sources with ground truth, its segmentation as
+    InstanceMasks labelled sim-oracle (labels: instance id → name)."""
+    bus.publish(keys.rgbd(rig, camera_id),
+                RgbdFrame(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, color=color,
+                          depth=np.asarray(depth_m, dtype=np.float32), intrinsics=intrinsics,
+                          world_to_camera=world_to_camera))
+    if seg is None:
+        return
+    ids = np.unique(seg[seg > 0]).astype(np.int32)
+    bus.publish(keys.masks(rig, camera_id),
+                InstanceMasks(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, frame_seq=seq,
+                              backend="sim-oracle", labels=[(labels or {}).get(int(i), f"instance_{i}") for i in ids],
+                              label_map=np.asarray(seg, dtype=np.int32), scores=np.ones(len(ids), np.float32),
+                              instance_ids=ids))
+
+
+def service_main(name: str, config_cls, run, argv: list[str] | None = None) -> int:
+    """`d3f service <name> [--config FILE] [--set key=value ...]`: load the typed config, run until signalled."""
+    p = argparse.ArgumentParser(prog=f"d3f service {name}")
+    p.add_argument("--config", default=None, help="YAML file under deploy/")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
+    args = p.parse_args(argv)
+    run(load(config_cls, args.config, args.set), stop_on_signals())
+    return 0

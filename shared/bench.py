@@ -141,7 +141,7 @@ def bench_fusion(quick: bool = False) -> dict:
             case[f"project_{str(dtype).split('.')[-1]}_points_per_s"] = pts.shape[0] / t16
             case[f"max_abs_diff_{str(dtype).split('.')[-1]}"] = float((s16.layers["feats"].float() - bf).abs().max())
         out["cases"].append(case)
-        del field, maps_hwc, maps_chw, bf, s
+        field = None  # release the tables before the next channel count
         gc.collect()
     # Distance + masks only (what keypoint search evaluates most).
     from shared.workflows import masks_from_segmentation
@@ -232,7 +232,7 @@ def bench_perception(quick: bool = False) -> dict:
             t, _, res = measure(lambda: backend.extract(img), 1)
             out[f"dinov2_{name}_images_per_s"] = 1 / t
             out[f"dinov2_{name}_map"] = list(res.feats.shape)
-            del backend
+            backend = None
     out["mask_consensus"] = bench_consensus(views, segs, quick)
     return out
 

@@ -108,3 +108,15 @@ def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | No
     cfg = from_dict(cls, data, cls.__name__)
     log.info("config %s: %s", cls.__name__, dataclasses.asdict(cfg))
     return cfg
+
+
+def build_backend(registry: dict, spec: dict | str, what: str, default: str | None = None):
+    """Instantiate `registry[spec["type"]](**rest)`; a clear error names unknown types and bad parameters."""
+    spec = {"type": spec} if isinstance(spec, str) else dict(spec)
+    kind = spec.pop("type", default)
+    if kind not in registry:
+        raise ValueError(f"{what} backend type {kind!r} unknown; available: {sorted(registry)}")
+    try:
+        return registry[kind](**spec)
+    except TypeError as exc:
+        raise ValueError(f"{what} backend {kind!r}: bad parameters {sorted(spec)} ({exc})") from None

@@ -9,6 +9,18 @@ DATA_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SEVEN_SCENES = DATA_ROOT / "7scenes"
 
 
+def wait_for(pred, timeout_s: float = 5.0, poll_s: float = 0.01) -> bool:
+    """Poll `pred` until it is true or `timeout_s` passes; returns its last value."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return bool(pred())
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

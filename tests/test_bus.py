@@ -10,18 +10,9 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import ErrorReport, Heartbeat, RgbdFrame
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_for
 
 RIG = "testrig"
-
-
-def wait_for(pred, timeout_s=5.0):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture

@@ -17,18 +17,9 @@ from shared.bus import Bus  # noqa: E402
 from shared.config import BusConfig  # noqa: E402
 from shared.messages import ArmCommand, ArmState, ErrorReport, Goal, RgbdFrame  # noqa: E402
 from shared.robot.primitives import top_down_pose  # noqa: E402
-from tests.conftest import free_port  # noqa: E402
+from tests.conftest import free_port, wait_for  # noqa: E402
 
 RIG = "simrig"
-
-
-def wait_for(pred, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 def test_arm_service_moves_the_simulated_arm_and_refuses_danger():

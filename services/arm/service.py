@@ -7,7 +7,6 @@ Commands run in this service's worker thread, never in a Zenoh callback.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import queue
@@ -18,10 +17,10 @@ import numpy as np
 
 from services.arm.backends import BACKENDS, ArmBackend, MeasuredState
 from services.arm.controller import ArmController
-from services.common import Heartbeats, stop_on_signals
+from services.common import Heartbeats, service_main
 from shared import keys
 from shared.bus import Bus
-from shared.config import BusConfig, load
+from shared.config import BusConfig
 from shared.messages import ArmCommand, ArmState
 from shared.robot.kinematics import Gen3Kinematics
 from shared.robot.safety import SafetyError, SafetyLimits
@@ -176,9 +175,4 @@ def run(cfg: ArmServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="d3f service arm")
-    p.add_argument("--config", default=None)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    args = p.parse_args(argv)
-    run(load(ArmServiceConfig, args.config, args.set), stop_on_signals())
-    return 0
+    return service_main("arm", ArmServiceConfig, run, argv)

@@ -77,11 +77,6 @@ BACKENDS = {"dataset": DatasetCamera, "synth": SynthCamera}
 
 
 def make_backend(spec: dict) -> CameraBackend:
-    spec = dict(spec)
-    kind = spec.pop("type", None)
-    if kind not in BACKENDS:
-        raise ValueError(f"camera backend type {kind!r} unknown; available: {sorted(BACKENDS)}")
-    try:
-        return BACKENDS[kind](**spec)
-    except TypeError as exc:
-        raise ValueError(f"camera backend {kind!r}: bad parameters {spec} ({exc})") from None
+    from shared.config import build_backend
+
+    return build_backend(BACKENDS, spec, "camera")

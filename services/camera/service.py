@@ -2,20 +2,16 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import threading
 import time
 
-import numpy as np
 
 from services.camera.backends import make_backend
-from services.common import Heartbeats, stop_on_signals
-from shared import keys
+from services.common import Heartbeats, publish_frame, service_main
 from shared.bus import Bus
-from shared.config import BusConfig, load
-from shared.messages import InstanceMasks, RgbdFrame
+from shared.config import BusConfig
 
 log = logging.getLogger("d3f.camera")
 
@@ -50,18 +46,8 @@ def run(cfg: CameraServiceConfig, stop: threading.Event, bus: Bus | None = None)
             stamp = time.time_ns()
             sent += 1
             for f in frame_set:
-                bus.publish(keys.rgbd(cfg.rig, f.camera_id),
-                            RgbdFrame(rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=f.camera_id,
-                                      color=f.color, depth=f.depth_m.astype(np.float32),
-                                      intrinsics=f.intrinsics, world_to_camera=f.world_to_camera))
-                if cfg.publish_masks and f.seg is not None:
-                    ids = np.unique(f.seg[f.seg > 0]).astype(np.int32)
-                    bus.publish(keys.masks(cfg.rig, f.camera_id),
-                                InstanceMasks(rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=f.camera_id,
-                                              frame_seq=sent, backend="sim-oracle",
-                                              labels=[f"instance_{i}" for i in ids],
-                                              label_map=f.seg.astype(np.int32),
-                                              scores=np.ones(len(ids), np.float32), instance_ids=ids))
+                publish_frame(bus, cfg.rig, sent, stamp, f.camera_id, f.color, f.depth_m, f.intrinsics,
+                              f.world_to_camera, f.seg if cfg.publish_masks else None)
             if cfg.max_frame_sets and sent >= cfg.max_frame_sets:
                 break
             stop.wait(max(0.0, period - (time.monotonic() - t0)))
@@ -75,10 +61,4 @@ def run(cfg: CameraServiceConfig, stop: threading.Event, bus: Bus | None = None)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="d3f service camera")
-    p.add_argument("--config", default=None)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    args = p.parse_args(argv)
-    cfg = load(CameraServiceConfig, args.config, args.set)
-    run(cfg, stop_on_signals())
-    return 0
+    return service_main("camera", CameraServiceConfig, run, argv)

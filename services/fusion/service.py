@@ -6,7 +6,6 @@ thread on the newest complete frame set, so a slow fusion never stalls the sessi
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import threading
@@ -14,11 +13,11 @@ import time
 
 import numpy as np
 
-from services.common import Heartbeats, stop_on_signals
+from services.common import Heartbeats, service_main
 from services.fusion.assembler import FrameSetAssembler
 from shared import keys
 from shared.bus import Bus
-from shared.config import BusConfig, load
+from shared.config import BusConfig
 from shared.core.fusion import DescriptorField, View, labels_to_probs
 from shared.core.keypoints import extract_keypoints
 from shared.messages import InstanceMasks, KeypointSet, RgbdFrame
@@ -120,10 +119,4 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="d3f service fusion")
-    p.add_argument("--config", default=None)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    args = p.parse_args(argv)
-    cfg = load(FusionServiceConfig, args.config, args.set)
-    run(cfg, stop_on_signals())
-    return 0
+    return service_main("fusion", FusionServiceConfig, run, argv)

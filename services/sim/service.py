@@ -4,19 +4,17 @@ state) and accepts the arm service's joint targets and gripper commands."""
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import threading
 import time
 
-import numpy as np
 
-from services.common import Heartbeats, stop_on_signals
+from services.common import Heartbeats, publish_frame, service_main
 from shared import keys
 from shared.bus import Bus
-from shared.config import BusConfig, load
-from shared.messages import ArmCommand, ArmState, Goal, InstanceMasks, RgbdFrame
+from shared.config import BusConfig
+from shared.messages import ArmCommand, ArmState, Goal
 
 log = logging.getLogger("d3f.sim")
 
@@ -60,6 +58,7 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
     bus.subscribe(keys.joint_target(cfg.rig, cfg.arm_id), on_target, expected=ArmCommand)
     beats = Heartbeats(bus, "sim")
     labels = [o.category for o in world.objects]
+    names = {o.instance: o.category for o in world.objects}
     bus.publish(keys.goal(cfg.rig), Goal(rig=cfg.rig, seq=0, stamp_ns=time.time_ns(), camera_id="reference",
                                          labels=labels, image=goal.image, intrinsics=goal.approx_intrinsics,
                                          world_to_camera=goal.approx_world_to_camera))
@@ -86,16 +85,8 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
                 sent += 1
                 stamp = time.time_ns()
                 for i, r in enumerate(rendered):
-                    cam = str(i)
-                    bus.publish(keys.rgbd(cfg.rig, cam), RgbdFrame(
-                        rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=cam, color=r.color, depth=r.depth_m,
-                        intrinsics=r.intrinsics, world_to_camera=r.world_to_camera))
-                    if cfg.publish_masks:
-                        ids = np.unique(r.seg[r.seg > 0]).astype(np.int32)
-                        bus.publish(keys.masks(cfg.rig, cam), InstanceMasks(
-                            rig=cfg.rig, seq=sent, stamp_ns=stamp, camera_id=cam, frame_seq=sent,
-                            backend="sim-oracle", labels=[labels[i - 1] for i in ids], label_map=r.seg,
-                            scores=np.ones(len(ids), np.float32), instance_ids=ids))
+                    publish_frame(bus, cfg.rig, sent, stamp, str(i), r.color, r.depth_m, r.intrinsics,
+                                  r.world_to_camera, r.seg if cfg.publish_masks else None, names)
                 if cfg.max_frame_sets and sent >= cfg.max_frame_sets:
                     break
             stop.wait(max(0.0, period - (time.monotonic() - t0)))
@@ -108,9 +99,4 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="d3f service sim")
-    p.add_argument("--config", default=None)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    args = p.parse_args(argv)
-    run(load(SimServiceConfig, args.config, args.set), stop_on_signals())
-    return 0
+    return service_main("sim", SimServiceConfig, run, argv)

@@ -164,8 +164,6 @@ FEATURE_BACKENDS = {"classical": ClassicalFeatures, "dinov2": Dinov2Features}
 
 
 def make_feature_backend(spec: dict | str) -> FeatureBackend:
-    spec = {"type": spec} if isinstance(spec, str) else dict(spec)
-    kind = spec.pop("type", "classical")
-    if kind not in FEATURE_BACKENDS:
-        raise ValueError(f"feature backend {kind!r} unknown; available: {sorted(FEATURE_BACKENDS)}")
-    return FEATURE_BACKENDS[kind](**spec)
+    from shared.config import build_backend
+
+    return build_backend(FEATURE_BACKENDS, spec, "feature", "classical")

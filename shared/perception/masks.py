@@ -322,8 +322,6 @@ MASK_BACKENDS = {"geometry": GeometryMasks, "grounded-sam": GroundedSam, "sim-or
 
 
 def make_mask_backend(spec: dict | str) -> MaskBackend:
-    spec = {"type": spec} if isinstance(spec, str) else dict(spec)
-    kind = spec.pop("type", "geometry")
-    if kind not in MASK_BACKENDS:
-        raise ValueError(f"mask backend {kind!r} unknown; available: {sorted(MASK_BACKENDS)}")
-    return MASK_BACKENDS[kind](**spec)
+    from shared.config import build_backend
+
+    return build_backend(MASK_BACKENDS, spec, "mask", "geometry")
