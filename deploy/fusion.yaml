@@ -5,6 +5,8 @@ bounds: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2]   # workspace box, world metres: x0 x
 per_instance: 100
 mu: 0.02
 device: cpu
+masks: bus            # bus: InstanceMasks messages (sim-oracle, extraction workers); or {type: geometry}
+features: color       # color: fused RGB as descriptors; or {type: classical} / {type: dinov2, weights: DIR}
 bus:
   mode: peer
   listen: ["tcp/127.0.0.1:0"]

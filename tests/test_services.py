@@ -105,3 +105,22 @@ def test_fusion_reports_inconsistent_sets(tmp_path):
                       scores=np.zeros(0, np.float32), instance_ids=np.zeros(0, np.int32))
     with pytest.raises(ValueError, match="camera 0"):
         fuse_frame_set(FusionServiceConfig(cameras=["0"]), {("0", "rgbd"): f, ("0", "masks"): m})
+
+
+def test_fusion_with_its_own_mask_and_feature_backends(tmp_path):
+    """masks: geometry and features: classical, from frames alone (no InstanceMasks on the bus)."""
+    from services.fusion.service import FrameSetFuser
+
+    scene = SynthScene.random(seed=6, num_objects=3)
+    views, _ = scene.views()
+    entry = {(v.camera_id, "rgbd"): RgbdFrame(camera_id=v.camera_id, color=v.color, depth=v.depth_m,
+                                               intrinsics=v.intrinsics, world_to_camera=v.world_to_camera)
+             for v in views}
+    cfg = FusionServiceConfig(per_instance=20, masks={"type": "geometry", "bounds": [[-0.5, 0.5], [-0.5, 0.5],
+                                                                                    [-0.06, 0.3]]},
+                              features={"type": "classical"})
+    res, labels = FrameSetFuser(cfg)(entry)
+    assert len(labels) == 3 and set(labels) == {"object"}
+    assert np.bincount(res.instance).tolist() == [0, 20, 20, 20]
+    assert res.feats.shape == (60, 33)
+    assert np.abs(scene.sdf(res.points)).max() < 3e-3

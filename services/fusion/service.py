@@ -33,6 +33,11 @@ class FusionServiceConfig:
     per_instance: int = 100
     mu: float = 0.02
     device: str = "cpu"
+    # Where instance masks come from: "bus" (InstanceMasks messages: extraction workers or the sim), or a
+    # mask backend computed here from the frames, e.g. {"type": "geometry"}.
+    masks: object = "bus"
+    # Keypoint descriptors: "color" (fused RGB) or a feature backend, e.g. {"type": "classical"}.
+    features: object = "color"
     max_sets: int = 0  # 0 = run until stopped
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
@@ -44,40 +49,76 @@ class FusionServiceConfig:
             raise ValueError("per_instance must be at least 1")
 
 
-def fuse_frame_set(cfg: FusionServiceConfig, entry: dict):
-    """Core call for one complete set: views and masks of every camera → KeypointResult and labels."""
-    views, masks, labels = [], [], {}
-    num = 0
+def _bus_masks(cfg: FusionServiceConfig, entry: dict, shapes: list) -> tuple[list[np.ndarray], dict]:
+    """Per-view probabilities (H, W, M+1) from InstanceMasks messages, over one shared id range."""
+    labels, num = {}, 0
     for cam in cfg.cameras:
         m: InstanceMasks = entry[(cam, "masks")]
         if m.label_map is not None:
             num = max(num, int(m.label_map.max(initial=0)))
+        else:
+            num = max(num, m.probs.shape[0] - 1)
         for i, name in zip(m.instance_ids.tolist(), m.labels):
             labels[int(i)] = name
-    for cam in cfg.cameras:
-        f: RgbdFrame = entry[(cam, "rgbd")]
+    out = []
+    for cam, shape in zip(cfg.cameras, shapes):
         m = entry[(cam, "masks")]
-        views.append(View(f.depth_m(), f.intrinsics, f.world_to_camera, np.asarray(f.color), camera_id=cam))
         if m.label_map is not None:
-            if m.label_map.shape != f.depth.shape:
-                raise ValueError(f"camera {cam}: mask {m.label_map.shape} and depth {f.depth.shape} differ")
-            masks.append(labels_to_probs(m.label_map.astype(np.int64), num))
+            if m.label_map.shape != shape:
+                raise ValueError(f"camera {cam}: mask {m.label_map.shape} and depth {shape} differ")
+            out.append(labels_to_probs(m.label_map.astype(np.int64), num))
         else:
             probs = np.moveaxis(np.asarray(m.probs, dtype=np.float32), 0, -1)
-            num = max(num, probs.shape[-1] - 1)
-            masks.append(probs)
-    if len({mk.shape[-1] for mk in masks}) != 1:
-        raise ValueError("cameras disagree on the number of instances")
-    field = DescriptorField(views, mu=cfg.mu, device=cfg.device)
-    res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
-                            feature_layer="color")
-    return res, [labels.get(i, f"instance_{i}") for i in range(1, masks[0].shape[-1])]
+            if probs.shape[-1] != num + 1:
+                raise ValueError(f"camera {cam}: {probs.shape[-1] - 1} instances, others have {num}")
+            out.append(probs)
+    return out, labels
+
+
+class FrameSetFuser:
+    """The core work of the service for one complete frame set, with the configured backends."""
+
+    def __init__(self, cfg: FusionServiceConfig):
+        from shared.perception.features import make_feature_backend
+        from shared.perception.masks import make_mask_backend
+
+        self.cfg = cfg
+        self.mask_backend = None if cfg.masks == "bus" else make_mask_backend(cfg.masks)
+        self.feature_backend = None if cfg.features == "color" else make_feature_backend(cfg.features)
+
+    def __call__(self, entry: dict):
+        cfg = self.cfg
+        views = []
+        for cam in cfg.cameras:
+            f: RgbdFrame = entry[(cam, "rgbd")]
+            views.append(View(f.depth_m(), f.intrinsics, f.world_to_camera, np.asarray(f.color), camera_id=cam))
+        if self.mask_backend is None:
+            masks, labels = _bus_masks(cfg, entry, [v.depth_m.shape for v in views])
+        else:
+            results = self.mask_backend.segment_views(views)
+            num = results[0].num_instances if results else 0
+            masks = [labels_to_probs(r.label_map, num) for r in results]
+            labels = {i: name for i, name in enumerate(results[0].labels, start=1)} if results else {}
+        field = DescriptorField(views, mu=cfg.mu, device=cfg.device)
+        layer = "color"
+        if self.feature_backend is not None:
+            field.add_layer("feats", [self.feature_backend.extract(v.color).feats for v in views])
+            layer = "feats"
+        res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
+                                feature_layer=layer)
+        return res, [labels.get(i, f"instance_{i}") for i in range(1, masks[0].shape[-1])]
+
+
+def fuse_frame_set(cfg: FusionServiceConfig, entry: dict):
+    """Views (and masks) of every camera → KeypointResult and instance labels."""
+    return FrameSetFuser(cfg)(entry)
 
 
 def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
     own_bus = bus is None
     bus = bus or Bus(cfg.bus, cfg.rig, "fusion")
-    assembler = FrameSetAssembler(cfg.cameras)
+    fuser = FrameSetFuser(cfg)
+    assembler = FrameSetAssembler(cfg.cameras, ("rgbd", "masks") if cfg.masks == "bus" else ("rgbd",))
 
     def on_rgbd(key, msg: RgbdFrame):
         assembler.add(msg.seq, msg.camera_id, "rgbd", msg)
@@ -97,7 +138,7 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
             seq, entry = item
             t0 = time.perf_counter()
             try:
-                res, labels = fuse_frame_set(cfg, entry)
+                res, labels = fuser(entry)
             except Exception as exc:  # bad data in one set must not stop the service
                 log.exception("frame set %d failed", seq)
                 bus.report_error(keys.all_rgbd(cfg.rig), f"frame set {seq}: {type(exc).__name__}: {exc}")
