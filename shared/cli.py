@@ -40,8 +40,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_frame_args(p)
     p.add_argument("--bounds", type=float, nargs=6, required=True, metavar=("X0", "X1", "Y0", "Y1", "Z0", "Z1"))
     p.add_argument("--voxel", type=float, default=0.004, help="grid spacing in metres")
-    p.add_argument("--color", choices=["instance", "color"], default="instance")
+    p.add_argument("--color", choices=["instance", "color", "pca"], default="instance",
+                   help="vertex colours: instance masks, fused colour, or a PCA of fused features")
+    p.add_argument("--features", choices=["classical", "dinov2"], default="classical", help="for --color pca")
+    p.add_argument("--weights", default=None, help="model directory for --features dinov2")
+    p.add_argument("--pca", default=None, help="a saved PCA (d3f pca fit) to colour with; else fitted and saved "
+                                               "next to the mesh as <out>.pca.npz")
     p.add_argument("--out", required=True)
+
+    p = sub.add_parser("pca", help="fit a feature-to-RGB PCA on images, to reuse across meshes and views")
+    pcasub = p.add_subparsers(dest="pca_command", required=True)
+    f = pcasub.add_parser("fit")
+    f.add_argument("--images", nargs="+", required=True)
+    f.add_argument("--features", choices=["classical", "dinov2"], default="classical")
+    f.add_argument("--weights", default=None)
+    f.add_argument("--out", required=True, help="output .npz")
 
     p = sub.add_parser("features", help="dense descriptors of one image")
     p.add_argument("--backend", choices=["classical", "dinov2"], default="classical")
@@ -100,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # MuJoCo's EGL set-up announces optional modules
     from shared import workflows
     from shared.core.datasets import DatasetError
 
@@ -117,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{args.out}: {len(res.points)} keypoints, per instance {counts}")
         elif args.command == "mesh":
             verts, faces = workflows.mesh(args.data, args.time, args.bounds, args.out, args.voxel, args.color,
-                                          args.mu)
+                                          args.mu, args.features, args.weights, args.pca)
             print(f"{args.out}: {len(verts)} vertices, {len(faces)} faces")
         elif args.command == "features":
             out = workflows.features(args.backend, args.image, args.out, args.weights, args.device)
@@ -127,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
                                   args.device)
             print(f"{args.out}: {len(out['labels'])} instances {[str(x) for x in out['labels']]} over "
                   f"{out['label_maps'].shape[0]} cameras")
+        elif args.command == "pca":
+            pca = workflows.fit_pca(args.images, args.out, args.features, args.weights)
+            print(f"{args.out}: PCA of {pca.mean.shape[0]}-channel {args.features} features over "
+                  f"{len(args.images)} images")
         elif args.command == "synth":
             from shared.core.synth import SynthScene
 

@@ -124,13 +124,52 @@ def keypoints(data, time_index: int, bounds, per_instance: int = 100, out_path=N
     return res
 
 
+def _feature_backend(name: str, weights=None, device: str = "cpu"):
+    from shared.perception.features import make_feature_backend
+
+    spec = {"type": name}
+    if name == "dinov2":
+        spec.update(weights=weights, device=device)
+    return make_feature_backend(spec)
+
+
+def fit_pca(images, out_path, features_backend: str = "classical", weights=None):
+    """A 3-component PCA of the features of these images, saved for reuse (meshes, viewers)."""
+    import cv2
+
+    from shared.core.pca import FeaturePCA
+
+    backend = _feature_backend(features_backend, weights)
+    feats = []
+    for path in images:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"{path}: not a readable image")
+        f = backend.extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).feats
+        feats.append(f.reshape(-1, f.shape[-1]).astype(np.float32))
+    pca = FeaturePCA.fit(np.concatenate(feats))
+    pca.save(out_path)
+    return pca
+
+
 def mesh(data, time_index: int, bounds, out_path, voxel_m: float = 0.004, color_mode: str = "instance",
-         mu: float = DEFAULT_MU_M):
+         mu: float = DEFAULT_MU_M, features_backend: str = "classical", weights=None, pca_path=None):
     from shared.core.mesh import extract_mesh, vertex_colors, write_ply
+    from shared.core.pca import FeaturePCA
 
     frame = load_frame(data, time_index, mu, need_masks=color_mode == "instance")
     verts, faces = extract_mesh(frame.field, parse_bounds(bounds), voxel_m)
-    cols = vertex_colors(frame.field, verts, color_mode) if len(verts) else None
+    pca = None
+    if color_mode == "pca":
+        backend = _feature_backend(features_backend, weights)
+        frame.field.add_layer("feats", [backend.extract(v.color).feats for v in frame.views])
+        if pca_path:
+            pca = FeaturePCA.load(pca_path)
+        elif len(verts):
+            feats = frame.field.evaluate(verts, layers=("feats",)).layers["feats"].float().numpy()
+            pca = FeaturePCA.fit(feats)
+            pca.save(f"{out_path}.pca.npz")
+    cols = vertex_colors(frame.field, verts, color_mode, pca=pca) if len(verts) else None
     write_ply(out_path, verts, faces, cols)
     return verts, faces
 
@@ -191,13 +230,20 @@ def demo(out_dir: str | Path, seed: int = 0, scene: str = "sim", task: str = "re
     verts, faces = extract_mesh(frame.field, mesh_bounds, 0.004)
     write_ply(out / "mesh_instance.ply", verts, faces, vertex_colors(frame.field, verts, "instance"))
     write_ply(out / "mesh_color.ply", verts, faces, vertex_colors(frame.field, verts, "color"))
+    from shared.core.pca import FeaturePCA
+
+    frame.field.add_layer("feats", [_feature_backend("classical").extract(v.color).feats for v in frame.views])
     pts = surface_points(frame.views, stride=3)
-    s = frame.field.evaluate(pts, layers=("masks", "color"))
+    s = frame.field.evaluate(pts, layers=("masks", "color", "feats"))
     ok = s.valid.numpy()
     pts, probs, rgb = pts[ok], s.layers["masks"].numpy()[ok], s.layers["color"].numpy()[ok]
+    pca = FeaturePCA.fit(s.layers["feats"].numpy()[ok])
+    pca.save(out / "pca.npz")
+    descriptor_rgb = (pca.transform(s.layers["feats"].numpy()[ok]) * 255).astype(np.uint8)
     rrd = write_recording(out / "demo.rrd", frame.views,
                           {"points_by_instance": (pts, instance_colors(probs.argmax(1))),
-                           "points_by_color": (pts, (np.clip(rgb, 0, 1) * 255).astype(np.uint8))},
+                           "points_by_color": (pts, (np.clip(rgb, 0, 1) * 255).astype(np.uint8)),
+                           "points_by_descriptor": (pts, descriptor_rgb)},
                           keypoints=(kp.points, kp.instance))
     result.update({"mesh_instance": out / "mesh_instance.ply", "mesh_color": out / "mesh_color.ply",
                    "recording": rrd, "mesh_vertices": len(verts), **stats,

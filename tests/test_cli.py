@@ -104,3 +104,25 @@ def test_sim_render_writes_frames_and_goal(tmp_path):
     assert main(["keypoints", "--data", str(out), "--time", "0", "--bounds", "-0.3", "0.35", "-0.35", "0.35",
                  "0", "0.25", "--per-instance", "20", "--out", str(tmp_path / "k.npz")]) == 0
     assert np.bincount(np.load(tmp_path / "k.npz")["instance"]).tolist() == [0, 20]
+
+
+def test_mesh_coloured_by_a_reusable_pca(scene_dir, tmp_path):
+    from shared.core.pca import FeaturePCA
+
+    images = [str(scene_dir / f"camera_{i}" / "color" / "0.png") for i in range(4)]
+    assert main(["pca", "fit", "--images", *images, "--out", str(tmp_path / "p.npz")]) == 0
+    pca = FeaturePCA.load(tmp_path / "p.npz")
+    assert pca.components.shape == (3, 33)
+    bounds = ["-0.4", "0.4", "-0.35", "0.35", "0", "0.2"]
+    for extra, name in ((["--pca", str(tmp_path / "p.npz")], "a.ply"), ([], "b.ply")):
+        ply = tmp_path / name
+        assert main(["mesh", "--data", str(scene_dir), "--time", "0", "--bounds", *bounds, "--voxel", "0.01",
+                     "--color", "pca", *extra, "--out", str(ply)]) == 0
+        _, _, cols = read_ply(ply)
+        assert cols.std() > 5
+    assert (tmp_path / "b.ply.pca.npz").is_file()  # fitted on the mesh and saved for reuse
+    # The saved PCA colours the same way every time it is reused.
+    again = tmp_path / "c.ply"
+    assert main(["mesh", "--data", str(scene_dir), "--time", "0", "--bounds", *bounds, "--voxel", "0.01",
+                 "--color", "pca", "--pca", str(tmp_path / "p.npz"), "--out", str(again)]) == 0
+    assert np.array_equal(read_ply(again)[2], read_ply(tmp_path / "a.ply")[2])
