@@ -233,8 +233,37 @@ def bench_perception(quick: bool = False) -> dict:
             out[f"dinov2_{name}_images_per_s"] = 1 / t
             out[f"dinov2_{name}_map"] = list(res.feats.shape)
             backend = None
+    if not quick:
+        out.update(bench_grounded_sam(img))
     out["mask_consensus"] = bench_consensus(views, segs, quick)
     return out
+
+
+def bench_grounded_sam(img: np.ndarray) -> dict:
+    """Grounded-SAM with random weights of the smallest public sizes (Grounding-DINO tiny: Swin-T + BERT-base;
+    SAM ViT-B) at their default preprocessing, 5 boxes per image."""
+    import tempfile
+
+    from transformers import (BertTokenizerFast, GroundingDinoConfig, GroundingDinoForObjectDetection,
+                              GroundingDinoImageProcessor, GroundingDinoProcessor, SamConfig, SamImageProcessor,
+                              SamModel, SamProcessor)
+
+    from shared.perception.masks import GroundedSam
+
+    with tempfile.TemporaryDirectory() as d:
+        gd, sam = Path(d) / "gd", Path(d) / "sam"
+        gd.mkdir()
+        words = ["[PAD]", "[UNK]", "[CLS]", "[SEP]", "[MASK]", ".", "mug", "fork"]
+        (gd / "vocab.txt").write_text("\n".join(words + [f"w{i}" for i in range(30522 - len(words))]) + "\n")
+        torch.manual_seed(0)
+        GroundingDinoForObjectDetection(GroundingDinoConfig()).save_pretrained(gd)
+        GroundingDinoProcessor(image_processor=GroundingDinoImageProcessor(),
+                               tokenizer=BertTokenizerFast(vocab_file=str(gd / "vocab.txt"))).save_pretrained(gd)
+        SamModel(SamConfig()).save_pretrained(sam)
+        SamProcessor(image_processor=SamImageProcessor()).save_pretrained(sam)
+        backend = GroundedSam(str(gd), str(sam), box_threshold=0.0, text_threshold=0.0, max_instances=5)
+        t, _, res = measure(lambda: backend.segment(img, ["mug", "fork"]), 1)
+    return {"grounded_sam_tiny_vitb_images_per_s": 1 / t, "grounded_sam_instances": res.num_instances}
 
 
 def bench_consensus(views, segs, quick: bool = False) -> dict:
@@ -310,6 +339,9 @@ def print_results(results: dict) -> None:
               f"images/s; DINOv2 ViT-S/14 {per['dinov2_vit_s14_images_per_s']:.3f} images/s, ViT-L/14 "
               f"{per['dinov2_vit_l14_images_per_s']:.3f} images/s (random weights, maps "
               f"{per['dinov2_vit_l14_map']})")
+        if "grounded_sam_tiny_vitb_images_per_s" in per:
+            print(f"Grounded-SAM (Grounding-DINO tiny + SAM ViT-B, random weights, "
+                  f"{per['grounded_sam_instances']} boxes): {per['grounded_sam_tiny_vitb_images_per_s']:.3f} images/s")
         mc = per["mask_consensus"]
         print(f"masks: cross-view consensus {mc['consensus_s']:.3f} s, geometry backend {mc['geometry_masks_s']:.3f} s, "
               f"consensus + fusion + keypoints {mc['consensus_fusion_keypoints_s']:.3f} s per 4-view frame set")
