@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps(results, indent=1))
             else:
                 bench.print_results(results)
-    except (DatasetError, ValueError, FileNotFoundError) as exc:
+    except (DatasetError, ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"d3f {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -3,6 +3,7 @@ service's keys over Zenoh); `kortex` drives a real Gen3 through Kinova's kortex_
 
 from __future__ import annotations
 
+import abc
 import time
 from dataclasses import dataclass
 
@@ -16,17 +17,20 @@ class MeasuredState:
     gripper_opening_m: float
 
 
-class ArmBackend:
+class ArmBackend(abc.ABC):
     """Interface. `advance(dt_s)` lets time pass: physics steps in simulation, a sleep on hardware."""
 
+    @abc.abstractmethod
     def read(self) -> MeasuredState:
-        raise NotImplementedError
+        """The measured joint positions, velocities and gripper opening."""
 
+    @abc.abstractmethod
     def send_joint_target(self, q_rad: np.ndarray) -> None:
-        raise NotImplementedError
+        """Track these 7 joint angles (already checked by the safety layer)."""
 
+    @abc.abstractmethod
     def send_gripper(self, opening_m: float) -> None:
-        raise NotImplementedError
+        """Open the fingers to this distance (m)."""
 
     def hold(self) -> None:
         """Stop moving: hold the measured position."""

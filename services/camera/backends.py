@@ -6,6 +6,7 @@ their vendor SDK lazily so that the rest of the system installs without it.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -25,9 +26,10 @@ class CameraFrame:
     seg: np.ndarray | None = None
 
 
-class CameraBackend:
+class CameraBackend(abc.ABC):
+    @abc.abstractmethod
     def frame_sets(self) -> Iterator[list[CameraFrame]]:
-        raise NotImplementedError
+        """Frame sets, one CameraFrame per camera captured together, until the source ends."""
 
     def close(self) -> None:
         pass

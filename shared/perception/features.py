@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,11 +36,12 @@ def _check_rgb(rgb) -> np.ndarray:
     return rgb
 
 
-class FeatureBackend:
+class FeatureBackend(abc.ABC):
     name = "base"
 
+    @abc.abstractmethod
     def extract(self, rgb: np.ndarray) -> FeatureResult:
-        raise NotImplementedError
+        """Descriptors of one RGB uint8 image (H, W, 3)."""
 
 
 class ClassicalFeatures(FeatureBackend):

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,13 +34,14 @@ class MaskResult:
         return len(self.labels)
 
 
-class MaskBackend:
+class MaskBackend(abc.ABC):
     """Multi-view interface: per-view results whose ids mean the same object in every view."""
 
     name = "base"
 
+    @abc.abstractmethod
     def segment_views(self, views: list[View], queries: list[str] | None = None, **context) -> list[MaskResult]:
-        raise NotImplementedError
+        """One MaskResult per view, ids shared across views."""
 
 
 class ImageMaskBackend(MaskBackend):
@@ -48,8 +50,9 @@ class ImageMaskBackend(MaskBackend):
     consensus_voxel_m = 0.03
     consensus_iou = 0.2
 
+    @abc.abstractmethod
     def segment(self, rgb: np.ndarray, queries: list[str]) -> MaskResult:
-        raise NotImplementedError
+        """Masks of one RGB uint8 image (H, W, 3) for the text queries."""
 
     def segment_views(self, views, queries=None, **context):
         from shared.perception.consensus import merge_views
