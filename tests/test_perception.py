@@ -277,3 +277,29 @@ def test_classical_correspondence_on_7scenes(seven_scenes):
     err = np.linalg.norm(pred - uv[visible], axis=1)
     assert visible.sum() > 1500
     assert (err <= 10).mean() >= 0.4
+
+
+def test_sam2_tracker_with_a_random_model():
+    """Runs where torchvision is installed (transformers' SAM2 processors need it); skipped elsewhere."""
+    pytest.importorskip("torchvision", reason="transformers' SAM2 processors need torchvision")
+    import tempfile
+
+    from transformers import Sam2ImageProcessor, Sam2VideoConfig, Sam2VideoModel, Sam2VideoProcessor
+    from transformers.models.sam2_video.video_processing_sam2_video import Sam2VideoVideoProcessor
+
+    from shared.perception.tracking import Sam2Tracker
+
+    with tempfile.TemporaryDirectory() as d:
+        torch.manual_seed(0)
+        Sam2VideoModel(Sam2VideoConfig()).save_pretrained(d)
+        Sam2VideoProcessor(image_processor=Sam2ImageProcessor(),
+                           video_processor=Sam2VideoVideoProcessor()).save_pretrained(d)
+        tracker = Sam2Tracker(d)
+        frames = [np.random.default_rng(i).integers(0, 255, (120, 160, 3), dtype=np.uint8) for i in range(3)]
+        first = np.zeros((120, 160), np.int32)
+        first[20:60, 30:80] = 1
+        first[70:110, 90:150] = 2
+        out = tracker.track(frames, MaskResult(first, ["a", "b"], np.ones(2, np.float32)))
+    assert len(out) == 3 and all(o.shape == (120, 160) and o.dtype == np.int32 for o in out)
+    assert set(np.unique(out[0])) == {0, 1, 2}  # the prompts come back on their own frame
+    assert all(set(np.unique(o)) <= {0, 1, 2} for o in out)

@@ -146,13 +146,17 @@ class Sam2Tracker:
                                                        input_masks=masks)
         h, w = frames[0].shape[:2]
         out = [np.zeros((h, w), np.int32) for _ in frames]
+        id_arr = np.asarray(ids, np.int32)
+
+        def label_map(pred_masks) -> np.ndarray:
+            logits = self.processor.post_process_masks([pred_masks], original_sizes=[[h, w]], binarize=False)[0]
+            probs = torch.sigmoid(logits[:, 0].float()).cpu().numpy()  # (objects, H, W)
+            lm = id_arr[probs.argmax(0)]
+            lm[probs.max(0) < 0.5] = 0
+            return lm
+
         with torch.inference_mode():
+            out[0] = label_map(self.model(inference_session=session, frame_idx=0).pred_masks)
             for res in self.model.propagate_in_video_iterator(session):
-                probs = self.processor.post_process_masks([res.pred_masks], original_sizes=[[h, w]],
-                                                          binarize=False)[0]
-                probs = torch.sigmoid(probs[:, 0]).float().cpu().numpy()  # (objects, H, W)
-                best = probs.argmax(0)
-                lm = np.asarray(ids, np.int32)[best]
-                lm[probs.max(0) < 0.5] = 0
-                out[res.frame_idx] = lm
+                out[res.frame_idx] = label_map(res.pred_masks)
         return out
