@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_frame_args(p)
     p.add_argument("--bounds", type=float, nargs=6, required=True, metavar=("X0", "X1", "Y0", "Y1", "Z0", "Z1"))
     p.add_argument("--per-instance", type=int, default=100)
+    p.add_argument("--masks", choices=["seg", "geometry"], default="seg",
+                   help="instance masks: the dataset's seg/ maps (simulated data) or the geometry backend")
     p.add_argument("--out", required=True, help="output .npz with points (n, 3), instance (n,), feats (n, 3)")
 
     p = sub.add_parser("mesh", help="marching-cubes mesh of the fused distance, as PLY")
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
             out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)
             print(f"{args.out}: {len(out['dist'])} points, {int(out['valid'].sum())} valid")
         elif args.command == "keypoints":
-            res = workflows.keypoints(args.data, args.time, args.bounds, args.per_instance, args.out, args.mu)
+            res = workflows.keypoints(args.data, args.time, args.bounds, args.per_instance, args.out, args.mu,
+                                      args.masks)
             counts = {int(k): int((res.instance == k).sum()) for k in res.candidates_per_instance}
             print(f"{args.out}: {len(res.points)} keypoints, per instance {counts}")
         elif args.command == "mesh":

@@ -31,18 +31,25 @@ def masks_from_segmentation(segs: list[np.ndarray]) -> tuple[list[np.ndarray], i
 
 
 def load_frame(data: str | Path, time_index: int, mu: float = DEFAULT_MU_M, need_masks: bool = False,
-               device: str = "cpu") -> LoadedFrame:
-    """Views of time `time_index` of a D³Fields-layout dataset, fused; masks from `camera_<i>/seg/` when
-    present (the simulator's ground-truth segmentation)."""
+               device: str = "cpu", mask_source: str = "seg") -> LoadedFrame:
+    """Views of time `time_index` of a D³Fields-layout dataset, fused, with instance masks from
+    `camera_<i>/seg/` (mask_source "seg": the simulator's ground truth, when present) or from a mask backend
+    run on the frames (mask_source "geometry")."""
     views, segs = load_d3fields_frame(data, time_index, with_seg=True)
     field = DescriptorField(views, mu=mu, device=device)
     masks, num = None, 0
-    if all(s is not None for s in segs):
+    if mask_source != "seg":
+        from shared.perception.masks import make_mask_backend
+
+        results = make_mask_backend(mask_source).segment_views(views)
+        masks, num = masks_from_segmentation([r.label_map for r in results])
+        field.add_layer("masks", masks)
+    elif all(s is not None for s in segs):
         masks, num = masks_from_segmentation(segs)
         field.add_layer("masks", masks)
     elif need_masks:
-        raise DatasetError(f"{data}: no camera_<i>/seg/{time_index}.png instance maps; the instance mask "
-                           f"backends that produce them from images come with the perception service")
+        raise DatasetError(f"{data}: no camera_<i>/seg/{time_index}.png instance maps; use a mask backend "
+                           f"instead (--masks geometry)")
     return LoadedFrame(views, field, masks, num)
 
 
@@ -113,10 +120,11 @@ def query(data, time_index: int, points_path, out_path, mu: float = DEFAULT_MU_M
     return out
 
 
-def keypoints(data, time_index: int, bounds, per_instance: int = 100, out_path=None, mu: float = DEFAULT_MU_M):
+def keypoints(data, time_index: int, bounds, per_instance: int = 100, out_path=None, mu: float = DEFAULT_MU_M,
+              mask_source: str = "seg"):
     from shared.core.keypoints import extract_keypoints
 
-    frame = load_frame(data, time_index, mu, need_masks=True)
+    frame = load_frame(data, time_index, mu, need_masks=True, mask_source=mask_source)
     res = extract_keypoints(frame.field, parse_bounds(bounds), per_instance=per_instance, masks=frame.masks,
                             feature_layer="color")
     if out_path is not None:

@@ -126,3 +126,13 @@ def test_mesh_coloured_by_a_reusable_pca(scene_dir, tmp_path):
     assert main(["mesh", "--data", str(scene_dir), "--time", "0", "--bounds", *bounds, "--voxel", "0.01",
                  "--color", "pca", "--pca", str(tmp_path / "p.npz"), "--out", str(again)]) == 0
     assert np.array_equal(read_ply(again)[2], read_ply(tmp_path / "a.ply")[2])
+
+
+def test_keypoints_with_geometry_masks(scene_dir, tmp_path):
+    scene = SynthScene.from_json((scene_dir / "scene.json").read_text())
+    out = tmp_path / "kg.npz"
+    assert main(["keypoints", "--data", str(scene_dir), "--time", "0", "--bounds", "-0.4", "0.4", "-0.35", "0.35",
+                 "0", "0.2", "--per-instance", "20", "--masks", "geometry", "--out", str(out)]) == 0
+    k = np.load(out)
+    assert np.bincount(k["instance"]).tolist() == [0, 20, 20, 20]
+    assert np.abs(scene.sdf(k["points"])).max() < 3e-3
