@@ -163,7 +163,7 @@ def test_scripted_push_moves_the_object_along(arm_world):
     direction = np.array([0.6, 0.8])
     start = p0[:2] - direction * 0.07
     end = p0[:2] + direction * 0.06
-    assert ctl.run_segments(push(kin, world.arm_state().q_rad, start, end, height_m=0.02)).completed
+    assert ctl.run_segments(push(kin, world.arm_state().q_rad, start, end, height_m=0.025)).completed
     world.step(0.5)
     moved = world.object_pose(box.name)[0][:2] - p0[:2]
     assert moved @ direction > 0.04  # at least 4 cm along the push
@@ -194,6 +194,10 @@ def test_refused_commands_never_move_the_arm(arm_world):
     _refuse(ctl, world, lambda: ctl.command_joint_position(too_fast, 0.01))
     # Below the table: IK to a TCP pose 5 cm under the table top, then command it slowly.
     res = kin.ik(top_down_pose([0.1, 0.0, -0.05]), q)
+    assert res.success
+    _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)))
+    # Fingertips into the table while the TCP itself stays above it.
+    res = kin.ik(top_down_pose([0.1, 0.0, 0.012]), q)
     assert res.success
     _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)))
     # Outside the workspace box.

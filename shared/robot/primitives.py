@@ -84,7 +84,7 @@ def grasp_and_place(kin, q0, grasp_pose: np.ndarray, place_pose: np.ndarray, app
     return segs
 
 
-def push(kin, q0, start_xy, end_xy, height_m: float = 0.02, approach_m: float = 0.1,
+def push(kin, q0, start_xy, end_xy, height_m: float = 0.025, approach_m: float = 0.1,
          speed_scale: float = 0.4) -> list[Segment]:
     """Closed gripper lowered behind start_xy to height_m, pushed in a straight line to end_xy, lifted away.
     The closing axis is kept across the push direction, so the two closed fingers side by side push as one

@@ -64,6 +64,15 @@ class SafetyMonitor:
             floor = self.limits.table_z_m + (self.limits.table_clearance_m if tool else 0.0)
             if p[2] < floor and not near_base:
                 raise SafetyError(f"{name} would go below the table plane (z = {p[2]:.3f} m)")
+        # Link frames sit at the finger roots; the fingertips reach past the TCP along its z axis.
+        tcp = frames.get("tool_frame")
+        if tcp is not None:
+            from shared.robot.description import FINGER_LENGTH_M, GRIPPER_BASE_LENGTH_M, TCP_OFFSET_M
+
+            reach = GRIPPER_BASE_LENGTH_M + FINGER_LENGTH_M - TCP_OFFSET_M
+            tip = tcp[:3, 3] + tcp[:3, 2] * reach
+            if tip[2] < self.limits.table_z_m - 1e-6:
+                raise SafetyError(f"the fingertips would go below the table plane (z = {tip[2]:.3f} m)")
 
     def check_pose(self, pose) -> None:
         pose = self._finite("pose", pose)
