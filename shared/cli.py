@@ -119,11 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     from shared import workflows
     from shared.core.datasets import DatasetError
 
-    if args.command == "service":
-        import importlib
-
-        return importlib.import_module(SERVICES[args.name]).main(args.args)
     try:
+        if args.command == "service":
+            import importlib
+
+            return importlib.import_module(SERVICES[args.name]).main(args.args)
         if args.command == "query":
             out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)
             print(f"{args.out}: {len(out['dist'])} points, {int(out['valid'].sum())} valid")

@@ -44,6 +44,8 @@ def test_every_deploy_config_loads():
     assert load(SimServiceConfig, "deploy/sim.yaml").task == "rearrange"
     arm = load(ArmServiceConfig, "deploy/arm.yaml")
     assert arm.backend["type"] == "sim" and arm.limits["table_z_m"] == 0.0
+    with pytest.raises(ValueError, match="bogus"):
+        load(ArmServiceConfig, "deploy/arm.yaml", ["limits.bogus=1"])
 
 
 def test_configs_load_from_deploy():

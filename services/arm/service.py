@@ -40,6 +40,16 @@ class ArmServiceConfig:
     limits: dict = dataclasses.field(default_factory=dict)  # SafetyLimits fields
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
+    def validate(self):
+        known = {f.name for f in dataclasses.fields(SafetyLimits)}
+        unknown = set(self.limits) - known
+        if unknown:
+            raise ValueError(f"limits: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+        if len(self.base_xyz_m) != 3:
+            raise ValueError("base_xyz_m must be [x, y, z] in metres")
+        if not 0 < self.speed_scale <= 1:
+            raise ValueError(f"speed_scale must be in (0, 1], got {self.speed_scale}")
+
 
 class BusSimArm(ArmBackend):
     """The sim service's arm, over the bus: targets out on joint_target, state in from hardware_state."""
