@@ -53,6 +53,29 @@ def _read_npy(path: Path, shape: tuple) -> np.ndarray:
     return arr
 
 
+def _read_txt_matrix(path: Path, shape: tuple) -> np.ndarray:
+    if not path.is_file():
+        raise DatasetError(f"{path}: file not found")
+    try:
+        mat = np.loadtxt(path)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: unreadable ({exc})") from None
+    if mat.shape != shape or not np.isfinite(mat).all():
+        raise DatasetError(f"{path}: not a finite {shape[0]}×{shape[1]} matrix")
+    return mat
+
+
+def _read_depth_mm(path: Path, colour_shape: tuple) -> np.ndarray:
+    """uint16 millimetre depth PNG of the same size as its colour image."""
+    depth = _read_image(path, cv2.IMREAD_UNCHANGED)
+    if depth.dtype != np.uint16 or depth.ndim != 2:
+        raise DatasetError(f"{path}: depth must be single-channel uint16 millimetres, "
+                           f"got {depth.dtype} with shape {depth.shape}")
+    if depth.shape != colour_shape[:2]:
+        raise DatasetError(f"{path}: size {depth.shape[::-1]} differs from colour {colour_shape[1::-1]}")
+    return depth
+
+
 def _check_pose(path: Path, mat: np.ndarray) -> None:
     rot = mat[:3, :3]
     if not np.allclose(mat[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3):
@@ -81,12 +104,7 @@ def load_d3fields_frame(root: str | Path, time_index: int, with_seg: bool = Fals
         color_path = cam / "color" / f"{time_index}.png"
         depth_path = cam / "depth" / f"{time_index}.png"
         bgr = _read_image(color_path, cv2.IMREAD_COLOR)
-        depth = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise DatasetError(f"{depth_path}: depth must be single-channel uint16 millimetres, "
-                               f"got {depth.dtype} with shape {depth.shape}")
-        if depth.shape != bgr.shape[:2]:
-            raise DatasetError(f"{depth_path}: size {depth.shape[::-1]} differs from colour {bgr.shape[1::-1]}")
+        depth = _read_depth_mm(depth_path, bgr.shape)
         ext_path = cam / "camera_extrinsics.npy"
         w2c = _read_npy(ext_path, (4, 4))
         _check_pose(ext_path, w2c)
@@ -130,34 +148,14 @@ def write_d3fields_frame(root: str | Path, time_index: int, views: list[View], s
 def load_7scenes_frames(root: str | Path, frame_ids: list[int]) -> list[View]:
     """Load 7-Scenes frames; pose.txt is camera→world and is inverted to world→camera here."""
     root = Path(root)
-    intr_path = root / "camera-intrinsics.txt"
-    if not intr_path.is_file():
-        raise DatasetError(f"{intr_path}: file not found")
-    try:
-        intr = np.loadtxt(intr_path)
-    except ValueError as exc:
-        raise DatasetError(f"{intr_path}: not a 3×3 matrix ({exc})") from None
-    if intr.shape != (3, 3) or not np.isfinite(intr).all():
-        raise DatasetError(f"{intr_path}: not a finite 3×3 matrix")
+    intr = _read_txt_matrix(root / "camera-intrinsics.txt", (3, 3))
     views = []
     for fid in frame_ids:
         stem = root / f"frame-{fid:06d}"
         bgr = _read_image(Path(f"{stem}.color.jpg"), cv2.IMREAD_COLOR)
-        depth_path = Path(f"{stem}.depth.png")
-        depth = _read_image(depth_path, cv2.IMREAD_UNCHANGED)
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise DatasetError(f"{depth_path}: depth must be uint16 millimetres")
-        if depth.shape != bgr.shape[:2]:
-            raise DatasetError(f"{depth_path}: size differs from colour")
+        depth = _read_depth_mm(Path(f"{stem}.depth.png"), bgr.shape)
         pose_path = Path(f"{stem}.pose.txt")
-        if not pose_path.is_file():
-            raise DatasetError(f"{pose_path}: file not found")
-        try:
-            c2w = np.loadtxt(pose_path)
-        except ValueError as exc:
-            raise DatasetError(f"{pose_path}: unreadable ({exc})") from None
-        if c2w.shape != (4, 4) or not np.isfinite(c2w).all():
-            raise DatasetError(f"{pose_path}: not a finite 4×4 matrix")
+        c2w = _read_txt_matrix(pose_path, (4, 4))
         _check_pose(pose_path, c2w)
         depth_m = depth.astype(np.float32) / 1000.0
         depth_m[depth == 65535] = 0.0
