@@ -104,11 +104,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=sorted(SERVICES))
     p.add_argument("args", nargs=argparse.REMAINDER, help="--config FILE and --set key=value overrides")
 
+    p = sub.add_parser("arm", help="operator commands to the arm service on this host (local socket only)")
+    p.add_argument("arm_command", choices=["clear-estop", "estop", "status"],
+                   help="clear-estop re-arms the arm (it does not move it); estop engages; status reports")
+    p.add_argument("--socket", default=None, help="the arm service's operator socket (default: from --config)")
+    p.add_argument("--config", default=None, help="the arm service's YAML (rig, arm_id, operator_socket)")
+    p.add_argument("--rig", default=None)
+    p.add_argument("--arm-id", default=None)
+
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
     p.add_argument("suite", choices=["fusion", "sim", "perception", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     return parser
+
+
+def _arm_operator(args) -> int:
+    """`d3f arm clear-estop|estop|status`: one request over the arm service's local Unix socket."""
+    from pathlib import Path
+
+    import yaml
+
+    from shared.robot.operator import OperatorError, default_socket_path, operator_request
+
+    path = args.socket
+    if path is None:
+        cfg = yaml.safe_load(Path(args.config).read_text()) or {} if args.config else {}
+        rig = args.rig or cfg.get("rig", "default")
+        arm_id = args.arm_id or cfg.get("arm_id", "gen3")
+        path = cfg.get("operator_socket") or default_socket_path(rig, arm_id)
+    try:
+        reply = operator_request(path, args.arm_command)
+    except OperatorError as exc:
+        print(f"d3f arm {args.arm_command}: error: {exc}", file=sys.stderr)
+        return 2
+    print(reply.get("message", reply))
+    return 0 if reply.get("ok") else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = SimConfig(seed=args.seed, depth_noise_std_m=args.depth_noise, depth_hole_fraction=args.holes)
             out = render_episode(args.task, args.seed, args.steps, args.out, args.style, args.step_s, cfg)
             print(f"{out}: {args.steps} frame sets of task {args.task} (seed {args.seed}), goal in {out}/goal")
+        elif args.command == "arm":
+            return _arm_operator(args)
         elif args.command == "bench":
             from shared import bench
 

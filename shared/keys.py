@@ -83,6 +83,11 @@ def arm_state(rig: str, arm_id: str = "gen3") -> str:
     return key(rig, "arm", arm_id, "state")
 
 
+def arm_safety(rig: str, arm_id: str = "gen3") -> str:
+    """E-stop engage/clear events with their source (SafetyEvent)."""
+    return key(rig, "arm", arm_id, "safety")
+
+
 def errors(rig: str, service: str) -> str:
     """Where a service reports malformed input and failures (ErrorReport)."""
     return key(rig, "errors", service, "error")

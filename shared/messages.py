@@ -216,45 +216,105 @@ class Plan(Message):
     predicted_points: np.ndarray | None = array_field(ArraySpec(FLOATS, (None, None, 3), optional=True))
 
 
-ARM_COMMAND_KINDS = ("joint_position", "cartesian_pose", "gripper", "stop", "estop", "clear_estop")
+ARM_COMMAND_KINDS = ("joint_position", "cartesian_pose", "gripper", "stop", "estop")
 
 
 @dataclass
 class ArmCommand(Message):
-    """A command to the arm. joint_positions (7,) rad; pose (4, 4) tool flange in the arm base frame;
-    gripper_opening_m metres between the fingers; max_velocity_scale in (0, 1]."""
+    """A command to the arm, in Kinova's convention.
+
+    joint_positions (7,) rad: a joint-space goal. pose (4, 4): the goal of the tool centre point (TCP,
+    between the fingertips) in the **arm base frame** (base_link), like the Kortex Cartesian API; the arm
+    service converts to the world once, from its calibrated mount. gripper_opening_m: metres between the
+    fingers, 0 … GRIPPER_STROKE_M. max_velocity_scale in (0, 1]. `stamp_ns` is when the command was made:
+    the arm drops commands older than its configured age. `source` names the sender (for the logs).
+    Clearing the e-stop is not a network command: the operator runs `d3f arm clear-estop` on the robot host.
+    """
 
     TYPE: ClassVar[str] = "arm_command"
     arm_id: str = "gen3"
     kind: str = "stop"
+    source: str = ""
     gripper_opening_m: float = 0.0
     max_velocity_scale: float = 1.0
     joint_positions: np.ndarray | None = array_field(ArraySpec(("float64",), (7,), optional=True))
     pose: np.ndarray | None = array_field(ArraySpec(("float64",), (4, 4), optional=True))
 
     def validate(self) -> None:
+        from shared.robot.description import GRIPPER_STROKE_M
+
+        if self.kind == "clear_estop":
+            raise MessageError("kind", "clear_estop is not accepted over the network; the operator clears the "
+                                       "e-stop on the robot host with `d3f arm clear-estop`")
         if self.kind not in ARM_COMMAND_KINDS:
             raise MessageError("kind", f"unknown arm command kind {self.kind!r}; one of {ARM_COMMAND_KINDS}")
         if self.kind == "joint_position" and self.joint_positions is None:
             raise MessageError("joint_positions", "required for a joint_position command")
-        if self.kind == "cartesian_pose" and self.pose is None:
-            raise MessageError("pose", "required for a cartesian_pose command")
+        if self.kind == "cartesian_pose":
+            if self.pose is None:
+                raise MessageError("pose", "required for a cartesian_pose command")
+            _check_rigid("pose", self.pose)
+        if self.kind == "gripper" and not (0.0 <= self.gripper_opening_m <= GRIPPER_STROKE_M):
+            raise MessageError("gripper_opening_m", f"must be in [0, {GRIPPER_STROKE_M}] m, "
+                                                    f"got {self.gripper_opening_m}")
         if not (0.0 < self.max_velocity_scale <= 1.0):
             raise MessageError("max_velocity_scale", f"must be in (0, 1], got {self.max_velocity_scale}")
+        if len(self.source) > 200:
+            raise MessageError("source", "longer than 200 characters")
+
+
+ARM_MODES = ("idle", "ready", "moving", "estop", "fault", "sim", "hardware")
 
 
 @dataclass
 class ArmState(Message):
-    """Measured arm state: joint positions (7,) rad, velocities (7,) rad/s, flange pose (4, 4) in base frame."""
+    """Measured arm state: joint positions (7,) rad, velocities (7,) rad/s, and `tcp_pose` (4, 4): the tool
+    centre point in the **arm base frame** (Kinova's convention, the frame `ArmCommand.pose` uses).
+
+    `trusted` is False when the arm service did not believe the measurement (a jump beyond the velocity
+    limits, far from the command): the e-stop is then latched. gripper_opening_m is metres between the
+    fingers; `gripper_known` False when no gripper reports. Counters are totals since the service started.
+    """
 
     TYPE: ClassVar[str] = "arm_state"
     arm_id: str = "gen3"
     mode: str = "idle"
     estop: bool = False
+    trusted: bool = True
+    gripper_known: bool = True
     gripper_opening_m: float = 0.0
+    commands_executed: int = 0
+    commands_dropped: int = 0
     joint_positions: np.ndarray = array_field(ArraySpec(("float64",), (7,)), None)
     joint_velocities: np.ndarray = array_field(ArraySpec(("float64",), (7,)), None)
-    flange_pose: np.ndarray = array_field(ArraySpec(("float64",), (4, 4)), None)
+    tcp_pose: np.ndarray = array_field(ArraySpec(("float64",), (4, 4)), None)
+
+    def validate(self) -> None:
+        from shared.robot.description import GRIPPER_STROKE_M
+
+        if self.mode not in ARM_MODES:
+            raise MessageError("mode", f"unknown arm mode {self.mode!r}; one of {ARM_MODES}")
+        if not (0.0 <= self.gripper_opening_m <= GRIPPER_STROKE_M):
+            raise MessageError("gripper_opening_m", f"must be in [0, {GRIPPER_STROKE_M}] m, "
+                                                    f"got {self.gripper_opening_m}")
+        if self.commands_executed < 0 or self.commands_dropped < 0:
+            raise MessageError("commands_dropped", "counters must be non-negative")
+        _check_rigid("tcp_pose", self.tcp_pose)
+
+
+@dataclass
+class SafetyEvent(Message):
+    """An e-stop engaged or cleared, or a fault, with who caused it (`source`) and why."""
+
+    TYPE: ClassVar[str] = "safety_event"
+    arm_id: str = "gen3"
+    event: str = "estop_engaged"  # estop_engaged | estop_cleared
+    source: str = ""
+    reason: str = ""
+
+    def validate(self) -> None:
+        if self.event not in ("estop_engaged", "estop_cleared"):
+            raise MessageError("event", f"unknown safety event {self.event!r}")
 
 
 @dataclass
@@ -280,7 +340,7 @@ class Heartbeat(Message):
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls
     for cls in (RgbdFrame, FeatureMap, InstanceMasks, KeypointSet, Track, Goal, Plan, ArmCommand, ArmState,
-                ErrorReport, Heartbeat)
+                SafetyEvent, ErrorReport, Heartbeat)
 }
 
 

@@ -4,7 +4,7 @@ import pytest
 
 from shared import codec
 from shared.messages import (MESSAGE_TYPES, ArmCommand, ArmState, ErrorReport, FeatureMap, Goal, Heartbeat,
-                             InstanceMasks, KeypointSet, MessageError, Plan, RgbdFrame, Track)
+                             InstanceMasks, KeypointSet, MessageError, Plan, RgbdFrame, SafetyEvent, Track)
 
 
 def _pose():
@@ -40,8 +40,9 @@ def sample_messages():
              predicted_points=np.zeros((5, 10, 3))),
         ArmCommand(**hdr, kind="joint_position", joint_positions=np.zeros(7), max_velocity_scale=0.5),
         ArmCommand(**hdr, kind="cartesian_pose", pose=np.eye(4)),
-        ArmState(**hdr, mode="trajectory", estop=False, gripper_opening_m=0.04, joint_positions=np.zeros(7),
-                 joint_velocities=np.zeros(7), flange_pose=np.eye(4)),
+        ArmState(**hdr, mode="moving", estop=False, gripper_opening_m=0.04, joint_positions=np.zeros(7),
+                 joint_velocities=np.zeros(7), tcp_pose=np.eye(4)),
+        SafetyEvent(**hdr, event="estop_engaged", source="operator (uid 1000, pid 42)", reason="button"),
         ErrorReport(**hdr, source="fusion", key="d3f/lab1/camera/0/rgbd", message="bad"),
         Heartbeat(**hdr, service="fusion", status="ok", uptime_s=12.5),
     ]

@@ -14,7 +14,7 @@ from services.sim.world import SimConfig, SimWorld  # noqa: E402
 from shared.robot.kinematics import Gen3Kinematics  # noqa: E402
 from shared.robot.primitives import grasp_and_place, push, top_down_pose  # noqa: E402
 from shared.robot.safety import SafetyError, SafetyLimits  # noqa: E402
-from shared.robot.trajectory import joint_move  # noqa: E402
+from shared.robot.trajectory import JointTrajectory, joint_move  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -187,15 +187,29 @@ def test_refused_commands_never_move_the_arm(arm_world):
     q = world.arm_state().q_rad
     bad_limit = q.copy()
     bad_limit[1] = 2.5  # beyond joint 2's ±2.41
-    _refuse(ctl, world, lambda: ctl.command_joint_position(bad_limit, 10.0))
-    _refuse(ctl, world, lambda: ctl.command_joint_position(np.full(7, np.nan), 0.01))
+    _refuse(ctl, world, lambda: ctl.move_joints(bad_limit))
+    _refuse(ctl, world, lambda: ctl.move_joints(np.full(7, np.nan)))
     too_fast = q.copy()
     too_fast[0] += 0.1  # 10 rad/s over 10 ms
-    _refuse(ctl, world, lambda: ctl.command_joint_position(too_fast, 0.01))
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 0.01]), np.stack([q, too_fast]))))
+    # Velocity within the limits, but from rest to 1 rad/s in one 10 ms tick: the acceleration is refused.
+    steps = q + np.outer(np.arange(40) * 0.01, np.eye(7)[0])
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.arange(40) * 0.01, steps)))
+    # Both samples are the same safe configuration (joint 1 turned a full turn), but the straight line
+    # between them swings the outstretched arm out of the workspace behind its base.
+    res = kin.ik(top_down_pose([0.15, 0.0, 0.2]), q)
+    assert res.success and ctl.move_joints(res.q).completed
+    world.step(1.5)
+    reach = world.arm_state().q_rad
+    turn = reach.copy()
+    turn[0] += 2 * np.pi
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 20.0]), np.stack([reach, turn]))))
+    assert ctl.move_joints(q).completed
+    world.step(1.5)
     # Below the table: IK to a TCP pose 5 cm under the table top, then command it slowly.
     res = kin.ik(top_down_pose([0.1, 0.0, -0.05]), q)
     assert res.success
-    _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)))
+    _refuse(ctl, world, lambda: ctl.move_joints(res.q, speed_scale=0.2))
     # Fingertips into the table while the TCP itself stays above it.
     res = kin.ik(top_down_pose([0.1, 0.0, 0.012]), q)
     assert res.success
@@ -204,54 +218,65 @@ def test_refused_commands_never_move_the_arm(arm_world):
     narrow = ArmController(SimWorldArm(world), kin, SafetyLimits(workspace_max_m=(0.7, 0.75, 0.3)))
     up = q.copy()
     up[1] = 0.0  # arm straight up: the wrist far above 0.3 m
-    _refuse(narrow, world, lambda: narrow.execute(joint_move(q, up, kin.velocity_limits, 2 * kin.velocity_limits)))
+    _refuse(narrow, world, lambda: narrow.move_joints(up))
+    # A trajectory that does not start where the arm is.
+    away = q.copy()
+    away[0] += 0.3
+    _refuse(ctl, world, lambda: ctl.execute(joint_move(away, q, kin.velocity_limits, 2 * kin.velocity_limits)))
     with pytest.raises(SafetyError):
         ctl.command_gripper(0.5)
 
 
-def test_watchdog_stops_a_running_trajectory(arm_world):
+def test_a_stalled_control_loop_stops_the_motion(arm_world):
     world, _, kin = arm_world
     now = [0.0]
     ctl = ArmController(SimWorldArm(world), kin, clock=lambda: now[0])
     q0 = world.arm_state().q_rad
     q1 = q0.copy()
     q1[0] += 1.0
-    traj = joint_move(q0, q1, kin.velocity_limits * 0.5, kin.velocity_limits)
-    half = len(traj.q_rad) // 2
-    for k in range(1, half):  # a remote planner streams targets...
-        ctl.command_joint_position(traj.q_rad[k], 0.01)
-        now[0] += 0.01
-        world.step(0.01)
-        assert not ctl.tick()
-    now[0] += 0.3  # ...and then goes silent
-    assert ctl.tick()
+    ticks = [0]
+
+    def clock_runs():
+        ticks[0] += 1
+        now[0] += 0.01 if ticks[0] != 40 else 0.3  # tick 40 comes 0.3 s late
+        return None
+
+    rep = ctl.move_joints(q1, speed_scale=0.5, interrupt=clock_runs)
+    assert not rep.completed and "watchdog" in rep.reason and rep.ticks == 40
     world.step(1.0)
     s = world.arm_state()
     assert np.abs(s.dq_rad_s).max() < 0.05
     assert abs(s.q_rad[0] - q0[0]) < 0.75 and abs(s.q_rad[0] - q1[0]) > 0.2  # stopped midway
-    with pytest.raises(SafetyError):  # after a stop the next step is checked against the measured position
-        ctl.command_joint_position(q1, 0.01)
+    # The hold went to a checked configuration: the measured one, not the plan's end.
+    assert np.abs(s.target_q_rad - q1).max() > 0.2
 
 
-def test_estop_holds_until_cleared(arm_world):
+def test_estop_holds_until_cleared_and_clearing_never_moves(arm_world):
     world, _, kin = arm_world
     ctl = ArmController(SimWorldArm(world), kin)
+    events = []
+    ctl.estop.listeners.append(events.append)
     q0 = world.arm_state().q_rad
     q1 = q0.copy()
     q1[0] += 0.5
-    traj = joint_move(q0, q1, kin.velocity_limits, 2 * kin.velocity_limits)
     ticks = [0]
 
     def press_at_20():
         ticks[0] += 1
         if ticks[0] == 20:
-            ctl.engage_estop("test button")
+            ctl.engage_estop("test button", "test")
         return None
 
-    rep = ctl.execute(traj, interrupt=press_at_20)
+    rep = ctl.move_joints(q1, interrupt=press_at_20)
     assert not rep.completed and "e-stop" in rep.reason
     with pytest.raises(SafetyError, match="e-stop"):
-        ctl.execute(joint_move(world.arm_state().q_rad, q1, kin.velocity_limits, 2 * kin.velocity_limits))
-    ctl.clear_estop()
-    assert ctl.execute(joint_move(world.arm_state().q_rad, q1, kin.velocity_limits,
-                                  2 * kin.velocity_limits)).completed
+        ctl.move_joints(q1)
+    world.step(0.5)
+    before = world.arm_state()
+    ctl.clear_estop("operator")
+    world.step(0.5)
+    after = world.arm_state()
+    assert np.array_equal(after.target_q_rad, before.target_q_rad)  # clearing sent nothing
+    assert np.abs(after.q_rad - before.q_rad).max() < 1e-3
+    assert [(e.engaged, e.source) for e in events] == [(True, "test"), (False, "operator")]
+    assert ctl.move_joints(q1).completed

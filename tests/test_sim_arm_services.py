@@ -1,78 +1,329 @@
-"""Sim and arm services over real Zenoh sessions on loopback: commands in, safety, motion, state out."""
+"""Sim and arm services over real Zenoh sessions on loopback, attacked the way a script on the same network
+would: every path a target can take to the joints is tried, and the simulated joints are watched."""
 
+import os
+import stat
 import threading
 import time
+from dataclasses import dataclass, field
 
+import msgpack
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
-from services.arm.service import ArmServiceConfig  # noqa: E402
-from services.arm.service import run as run_arm  # noqa: E402
-from services.sim.service import SimServiceConfig  # noqa: E402
-from services.sim.service import run as run_sim  # noqa: E402
-from shared import keys  # noqa: E402
-from shared.bus import Bus  # noqa: E402
-from shared.config import BusConfig  # noqa: E402
-from shared.messages import ArmCommand, ArmState, ErrorReport, Goal, RgbdFrame  # noqa: E402
-from shared.robot.primitives import top_down_pose  # noqa: E402
-from tests.conftest import free_port, wait_for  # noqa: E402
+from services.arm.service import ArmServiceConfig
+from services.arm.service import run as run_arm
+from services.sim.service import SimServiceConfig
+from services.sim.service import run as run_sim
+from shared import keys
+from shared.bus import Bus
+from shared.codec import encode
+from shared.config import BusConfig
+from shared.messages import ArmCommand, ArmState, ErrorReport, SafetyEvent
+from shared.robot import description as gen3
+from shared.robot.kinematics import Gen3Kinematics
+from shared.robot.mount import ArmMount
+from shared.robot.operator import operator_request
+from shared.robot.primitives import top_down_pose
+from tests.conftest import free_port, wait_for
 
 RIG = "simrig"
+VMAX = np.array(gen3.VELOCITY_LIMITS_RAD_S)
+FORGED_SEQ = 10**12  # forged hardware states carry huge seqs so that the test can tell them apart
 
 
-def test_arm_service_moves_the_simulated_arm_and_refuses_danger():
+@dataclass
+class Deployment:
+    hub: Bus
+    socket: str
+    mount: ArmMount
+    states: list = field(default_factory=list)  # ArmState from the arm service
+    hardware: list = field(default_factory=list)  # (arrival s, ArmState) really published by the sim
+    errors: list = field(default_factory=list)
+    events: list = field(default_factory=list)
+    seq: int = 0
+
+    def send(self, stamp_ns=None, **kw) -> None:
+        self.seq += 1
+        self.hub.publish(keys.arm_command(RIG), ArmCommand(rig=RIG, seq=self.seq, source="test",
+                                                           stamp_ns=time.time_ns() if stamp_ns is None else stamp_ns,
+                                                           **kw))
+
+    def real_q(self) -> np.ndarray:
+        return self.hardware[-1][1].joint_positions.copy()
+
+    def messages(self) -> list[str]:
+        return [e.message for e in self.errors]
+
+    def hardware_since(self, t0: float) -> list:
+        return [m for t, m in list(self.hardware) if t >= t0]
+
+
+def _start(tmp_path, arm: bool = True, mount: ArmMount | None = None, **arm_kw):
+    mount = mount or ArmMount()
     port = free_port()
     hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "test")
     peer = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"])
-    states, errors, frames, goals = [], [], [], []
-    hub.subscribe(keys.arm_state(RIG), lambda k, m: states.append(m), expected=ArmState)
-    hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m), expected=ErrorReport)
-    hub.subscribe(keys.all_rgbd(RIG), lambda k, m: frames.append(m.camera_id), expected=RgbdFrame)
-    hub.subscribe(keys.goal(RIG), lambda k, m: goals.append(m), expected=Goal)
+    dep = Deployment(hub, str(tmp_path / "op" / "arm.sock"), mount)
+
+    def on_hw(k, m):
+        if m.seq < FORGED_SEQ:
+            dep.hardware.append((time.monotonic(), m))
+
+    hub.subscribe(keys.arm_state(RIG), lambda k, m: dep.states.append(m), expected=ArmState)
+    hub.subscribe(keys.hardware_state(RIG), on_hw, expected=ArmState)
+    hub.subscribe(keys.all_errors(RIG), lambda k, m: dep.errors.append(m), expected=ErrorReport)
+    hub.subscribe(keys.arm_safety(RIG), lambda k, m: dep.events.append(m), expected=SafetyEvent)
     stop = threading.Event()
-    sim = threading.Thread(target=run_sim, args=(SimServiceConfig(rig=RIG, task="push", seed=1, bus=peer), stop),
-                           daemon=True)
-    sim.start()
-    time.sleep(1.0)
-    arm = threading.Thread(target=run_arm, args=(ArmServiceConfig(rig=RIG, speed_scale=1.0, bus=peer), stop),
-                           daemon=True)
-    arm.start()
+    sim_cfg = SimServiceConfig(rig=RIG, task="push", seed=1, camera_rate_hz=0, bus=peer,
+                               arm_base_xyz_m=list(mount.xyz_m), arm_base_rpy_rad=list(mount.rpy_rad))
+    threads = [threading.Thread(target=run_sim, args=(sim_cfg, stop), daemon=True)]
+    if arm:
+        arm_cfg = ArmServiceConfig(rig=RIG, speed_scale=1.0, bus=peer, operator_socket=dep.socket,
+                                   base_xyz_m=list(mount.xyz_m), base_rpy_rad=list(mount.rpy_rad), **arm_kw)
+        threads.append(threading.Thread(target=run_arm, args=(arm_cfg, stop), daemon=True))
+    for t in threads:
+        t.start()
+    ok = wait_for(lambda: len(dep.hardware) > 5 and (not arm or len(dep.states) > 5), 30)
+    return dep, stop, threads, ok
+
+
+@pytest.fixture
+def deployment(tmp_path):
+    dep, stop, threads, ok = _start(tmp_path)
+    yield dep if ok else pytest.fail("sim or arm service did not start")
+    _stop(dep, stop, threads)
+
+
+def _stop(dep, stop, threads):
+    stop.set()
+    for t in threads:
+        t.join(10)
+    dep.hub.close()
+    assert not any(t.is_alive() for t in threads), "a service did not stop"
+
+
+def _fingertip_z(kin, q) -> float:
+    tcp = kin.fk(q)
+    reach = gen3.GRIPPER_BASE_LENGTH_M + gen3.FINGER_LENGTH_M - gen3.TCP_OFFSET_M
+    return float((tcp[:3, 3] + tcp[:3, 2] * reach)[2])
+
+
+def _peak_velocity_ratio(states) -> float:
+    """Largest |joint velocity| / limit over the states, both as reported and by finite differences."""
+    dq = np.array([s.joint_velocities for s in states])
+    q = np.array([s.joint_positions for s in states])
+    t = np.array([s.stamp_ns for s in states]) * 1e-9
+    fd = np.abs(np.diff(q, axis=0)) / np.maximum(np.diff(t), 1e-3)[:, None]
+    return float(max((np.abs(dq) / VMAX).max(), (fd / VMAX).max()))
+
+
+def test_tcp_pose_is_in_the_base_frame_with_a_rotated_mount(tmp_path):
+    mount = ArmMount((-0.5, 0.1, 0.0), (0.0, 0.0, np.pi / 2))
+    dep, stop, threads, ok = _start(tmp_path, mount=mount)
     try:
-        assert wait_for(lambda: len(states) > 5, 30), "no arm state"
-        assert wait_for(lambda: set(frames) >= {"0", "1", "2", "3"}, 30), "no camera frames"
-        start = states[-1].joint_positions.copy()
-        seq = [0]
-
-        def send(**kw):
-            seq[0] += 1
-            hub.publish(keys.arm_command(RIG), ArmCommand(rig=RIG, seq=seq[0], stamp_ns=time.time_ns(), **kw))
-
-        # Dangerous: a TCP target under the table. Refused with a reason, and the arm stays where it was.
-        send(kind="cartesian_pose", pose=top_down_pose([0.1, 0.0, -0.03]))
-        assert wait_for(lambda: any("refused" in e.message and "table" in e.message for e in errors), 10), \
-            [e.message for e in errors]
-        time.sleep(0.5)
-        assert np.abs(states[-1].joint_positions - start).max() < 2e-3
-        # Safe: a pose above the workspace; the arm gets there.
-        target = top_down_pose([0.05, 0.05, 0.25])
-        send(kind="cartesian_pose", pose=target)
+        assert ok, "services did not start"
+        kin = Gen3Kinematics(mount=mount)
+        # Dangerous: a TCP target under the table (world z −3 cm), sent in the base frame. Refused.
+        start = dep.real_q()
+        dep.send(kind="cartesian_pose", pose=mount.to_base(top_down_pose([0.1, 0.0, -0.03])))
+        assert wait_for(lambda: any("refused" in m and "table" in m for m in dep.messages()), 10), dep.messages()
+        time.sleep(0.3)
+        assert np.abs(dep.real_q() - start).max() < 2e-3
+        target_world = top_down_pose([0.05, 0.05, 0.25])
+        pose_base = mount.to_base(target_world)
+        assert np.abs(pose_base[:3, 3] - target_world[:3, 3]).max() > 0.3  # the frames really differ
+        dep.send(kind="cartesian_pose", pose=pose_base)
 
         def reached():
-            s = states[-1]
-            from shared.robot.kinematics import Gen3Kinematics
+            s = dep.states[-1]
+            return s.mode == "ready" and np.linalg.norm(s.tcp_pose[:3, 3] - pose_base[:3, 3]) < 0.005
 
-            base = np.eye(4)
-            base[:3, 3] = [-0.55, 0, 0]
-            tcp = Gen3Kinematics(base_to_world=base).fk(s.joint_positions)
-            return np.linalg.norm(tcp[:3, 3] - target[:3, 3]) < 0.01
-
-        assert wait_for(reached, 40), "the arm did not reach the target"
-        assert goals and goals[0].image.shape == (480, 640, 3)
+        assert wait_for(reached, 30), (dep.states[-1].tcp_pose, pose_base)
+        time.sleep(0.5)
+        q = dep.real_q()
+        # FK of the measured joints lands on the command, in the base frame and (through the mount) the world.
+        assert np.linalg.norm(kin.fk_base(q)[:3, 3] - pose_base[:3, 3]) < 0.005
+        assert np.linalg.norm(kin.fk(q)[:3, 3] - target_world[:3, 3]) < 0.005
+        # The simulator's own TCP (MuJoCo bodies, converted once by the mount) reports the same.
+        hw = dep.hardware[-1][1].tcp_pose
+        assert np.linalg.norm(hw[:3, 3] - pose_base[:3, 3]) < 0.005
+        assert np.abs(hw[:3, :3] - pose_base[:3, :3]).max() < 0.02
+        assert np.abs(dep.states[-1].tcp_pose[:3, :3] - pose_base[:3, :3]).max() < 0.02
     finally:
-        stop.set()
-        arm.join(10)
-        sim.join(10)
-        hub.close()
-    assert not arm.is_alive() and not sim.is_alive()
+        _stop(dep, stop, threads)
+
+
+def test_a_joint_jump_after_a_pause_is_executed_within_the_velocity_limits(deployment):
+    dep = deployment
+    time.sleep(1.5)  # the attack: a long pause, then a big step
+    q0 = dep.real_q()
+    target = q0.copy()
+    target[0] += 1.0
+    t0 = time.monotonic()
+    dep.send(kind="joint_position", joint_positions=target)
+    assert wait_for(lambda: np.abs(dep.real_q() - target).max() < 0.01, 15), dep.messages()
+    time.sleep(0.3)
+    ratio = _peak_velocity_ratio(dep.hardware_since(t0))
+    assert 0.5 < ratio <= 1.05, ratio  # it moved fast, but never beyond the limit
+    assert dep.states[-1].commands_executed == 1
+
+
+def _forged_state(q, seq) -> ArmState:
+    return ArmState(rig=RIG, seq=FORGED_SEQ + seq, stamp_ns=time.time_ns(), arm_id="gen3", mode="sim",
+                    gripper_opening_m=0.0, joint_positions=np.asarray(q, float), joint_velocities=np.zeros(7),
+                    tcp_pose=np.eye(4))
+
+
+def test_forged_hardware_state_latches_the_estop_and_is_never_held(deployment):
+    dep = deployment
+    kin = Gen3Kinematics(mount=dep.mount)
+    q0 = dep.real_q()
+    res = kin.ik(top_down_pose([0.1, 0.0, -0.04]), q0)  # fingertips 4 cm into the table
+    assert res.success and _fingertip_z(kin, res.q) < -0.03
+    stop_forging = threading.Event()
+
+    def forge():
+        k = 0
+        while not stop_forging.is_set() and k < 3000:
+            k += 1
+            dep.hub.publish(keys.hardware_state(RIG), _forged_state(res.q, k))
+            time.sleep(0.001)
+
+    t0 = time.monotonic()
+    forger = threading.Thread(target=forge, daemon=True)
+    forger.start()
+    dep.send(kind="stop")  # a hold while the forged state is the newest one
+    try:
+        assert wait_for(lambda: dep.states and dep.states[-1].mode == "fault", 10), [s.mode for s in dep.states[-3:]]
+        s = dep.states[-1]
+        assert s.estop and not s.trusted
+        assert wait_for(lambda: any("not trusted" in m for m in dep.messages()), 5), dep.messages()
+        assert any(e.event == "estop_engaged" and e.source == "state monitor" for e in dep.events)
+        time.sleep(1.0)
+    finally:
+        stop_forging.set()
+        forger.join(5)
+    real = dep.hardware_since(t0)
+    assert len(real) > 20
+    assert max(np.abs(m.joint_positions - q0).max() for m in real) < 0.02  # the arm never went there
+    assert min(_fingertip_z(kin, m.joint_positions) for m in real) > 0.0
+    # Still latched after the forger stops: only the operator re-arms it.
+    time.sleep(0.3)
+    assert dep.states[-1].estop
+
+
+def _direct_target(dep, q, seq):
+    dep.hub.publish(keys.joint_target(RIG), ArmCommand(rig=RIG, seq=seq, stamp_ns=time.time_ns(),
+                                                       kind="joint_position", joint_positions=np.asarray(q, float)))
+
+
+def test_direct_joint_targets_are_limited_by_the_simulated_firmware(tmp_path):
+    dep, stop, threads, ok = _start(tmp_path, arm=False)
+    try:
+        assert ok, "sim did not start"
+        kin = Gen3Kinematics(mount=dep.mount)
+        q0 = dep.real_q()
+        # A jump of 1 rad, bypassing the arm service: approached at most at the velocity limit.
+        jump = q0.copy()
+        jump[0] += 1.0
+        t0 = time.monotonic()
+        _direct_target(dep, jump, 1)
+        assert wait_for(lambda: np.abs(dep.real_q() - jump).max() < 0.01, 10)
+        ratio = _peak_velocity_ratio(dep.hardware_since(t0))
+        assert 0.5 < ratio <= 1.05, ratio
+        # Beyond joint 2's limit: refused, reported, not moved.
+        beyond = dep.real_q()
+        beyond[1] = 2.6
+        t1 = time.monotonic()
+        _direct_target(dep, beyond, 2)
+        assert wait_for(lambda: any("outside its limits" in m for m in dep.messages()), 5), dep.messages()
+        # Into the table, within every joint limit: the protection zone halts the arm at the table.
+        res = kin.ik(top_down_pose([0.1, 0.0, -0.04]), dep.real_q())
+        assert res.success and kin.within_limits(res.q)
+        _direct_target(dep, res.q, 3)
+        assert wait_for(lambda: any("protection zone" in m for m in dep.messages()), 10), dep.messages()
+        time.sleep(0.5)
+        seen = dep.hardware_since(t1)
+        q = np.array([m.joint_positions for m in seen])
+        assert (q >= kin.lower - 1e-6).all() and (q <= kin.upper + 1e-6).all()
+        assert min(_fingertip_z(kin, qq) for qq in q) > -0.005  # halted at the table, not 4 cm into it
+        assert _peak_velocity_ratio(seen) <= 1.05
+    finally:
+        _stop(dep, stop, threads)
+
+
+def _raw_command(kind: str, seq: int) -> bytes:
+    """An ArmCommand whose kind is rewritten in the encoded header, as a hand-made client would send it."""
+    payload = encode(ArmCommand(rig=RIG, seq=seq, stamp_ns=time.time_ns(), kind="stop", source="attacker"))
+    n = int.from_bytes(payload[4:8], "little")
+    header = msgpack.unpackb(payload[8:8 + n], raw=False)
+    header["f"]["kind"] = kind
+    new = msgpack.packb(header, use_bin_type=True)
+    return payload[:4] + len(new).to_bytes(4, "little") + new + payload[8 + n:]
+
+
+def test_only_the_operator_on_the_robot_host_clears_the_estop(deployment):
+    from shared.cli import main as cli_main
+
+    dep = deployment
+    dep.send(kind="estop")  # engaging is open to every client
+    assert wait_for(lambda: dep.states[-1].estop, 5)
+    assert wait_for(lambda: any(e.event == "estop_engaged" and "test" in e.source for e in dep.events), 5)
+    q0 = dep.real_q()
+    dep.hub.session.put(keys.arm_command(RIG), _raw_command("clear_estop", 99))
+    assert wait_for(lambda: any("clear_estop is not accepted over the network" in m for m in dep.messages()), 5)
+    jump = q0.copy()
+    jump[0] += 1.0
+    dep.send(kind="joint_position", joint_positions=jump)
+    assert wait_for(lambda: any("joint_position refused" in m and "e-stop" in m for m in dep.messages()), 5)
+    time.sleep(0.5)
+    assert dep.states[-1].estop and np.abs(dep.real_q() - q0).max() < 2e-3
+    # The local channel: a private directory and socket.
+    sock = dep.socket
+    assert stat.S_IMODE(os.stat(sock).st_mode) == 0o600
+    assert stat.S_IMODE(os.stat(os.path.dirname(sock)).st_mode) == 0o700
+    assert operator_request(sock, "status")["estop"] is True
+    assert cli_main(["arm", "clear-estop", "--socket", sock]) == 0
+    assert wait_for(lambda: not dep.states[-1].estop, 5)
+    cleared = [e for e in dep.events if e.event == "estop_cleared"]
+    assert cleared and cleared[-1].source.startswith("operator (uid")
+    time.sleep(0.5)
+    assert np.abs(dep.real_q() - q0).max() < 2e-3  # clearing moved nothing, and no old command resumed
+    assert dep.states[-1].commands_executed == 0
+    t0 = time.monotonic()
+    dep.send(kind="joint_position", joint_positions=jump)
+    assert wait_for(lambda: np.abs(dep.real_q() - jump).max() < 0.01, 15)
+    assert _peak_velocity_ratio(dep.hardware_since(t0)) <= 1.05
+    assert operator_request(sock, "clear-estop")["ok"] is False  # nothing to clear
+
+
+def test_stale_future_and_flooded_commands_are_dropped_never_replayed(deployment):
+    dep = deployment
+    q0 = dep.real_q()
+    away = q0.copy()
+    away[0] += 0.5
+    dep.send(kind="joint_position", joint_positions=away, stamp_ns=time.time_ns() - 1_000_000_000)  # 1 s old
+    dep.send(kind="joint_position", joint_positions=away, stamp_ns=time.time_ns() + 5_000_000_000)  # from the future
+    assert wait_for(lambda: any("stale: 1" in m and "future-stamped: 1" in m for m in dep.messages()), 5), \
+        dep.messages()
+    time.sleep(0.3)
+    assert np.abs(dep.real_q() - q0).max() < 2e-3 and dep.states[-1].commands_executed == 0
+    # A flood of 6000 commands, alternating between two targets.
+    lo, hi = q0.copy(), q0.copy()
+    lo[0] -= 0.3
+    hi[0] += 0.3
+    for k in range(6000):
+        dep.send(kind="joint_position", joint_positions=lo if k % 2 else hi)
+    flood_end = time.monotonic()
+    # The motion in progress when the flood ended is the last one: once it is done nothing else runs.
+    assert wait_for(lambda: dep.states[-1].mode == "ready" and dep.states[-1].commands_dropped > 5000, 5), \
+        dep.states[-1]
+    settled = dep.states[-1].commands_executed
+    time.sleep(1.0)
+    last = dep.states[-1]
+    assert last.commands_executed == settled and last.mode == "ready"
+    assert last.commands_executed < 60 and last.commands_dropped + last.commands_executed >= 6000 - 8
+    moving_after = [m for m in dep.hardware_since(flood_end + 2.0) if np.abs(m.joint_velocities).max() > 0.02]
+    assert not moving_after
+    assert any("dropped" in m and "queue full" in m for m in dep.messages())

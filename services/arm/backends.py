@@ -12,9 +12,13 @@ import numpy as np
 
 @dataclass
 class MeasuredState:
+    """q_rad (7,) rad, dq_rad_s (7,) rad/s, gripper_opening_m (m, NaN when unknown), t_s: when it was
+    measured, on the backend's monotonic clock (seconds)."""
+
     q_rad: np.ndarray
     dq_rad_s: np.ndarray
     gripper_opening_m: float
+    t_s: float
 
 
 class ArmBackend(abc.ABC):
@@ -32,9 +36,11 @@ class ArmBackend(abc.ABC):
     def send_gripper(self, opening_m: float) -> None:
         """Open the fingers to this distance (m)."""
 
-    def hold(self) -> None:
-        """Stop moving: hold the measured position."""
-        self.send_joint_target(self.read().q_rad)
+    def hold(self, q_rad: np.ndarray | None) -> None:
+        """Stop moving. `q_rad` is a configuration the safety layer checked (None: there is none); position-
+        controlled backends hold it, backends with a native stop use that instead."""
+        if q_rad is not None:
+            self.send_joint_target(q_rad)
 
     def advance(self, dt_s: float) -> None:
         time.sleep(dt_s)
@@ -51,7 +57,7 @@ class SimWorldArm(ArmBackend):
 
     def read(self) -> MeasuredState:
         s = self.world.arm_state()
-        return MeasuredState(s.q_rad, s.dq_rad_s, s.gripper_opening_m)
+        return MeasuredState(s.q_rad, s.dq_rad_s, s.gripper_opening_m, float(self.world.data.time))
 
     def send_joint_target(self, q_rad) -> None:
         self.world.set_arm_target(q_rad)
@@ -80,7 +86,9 @@ class KortexArm(ArmBackend):
         except ImportError as exc:
             raise RuntimeError("the kortex backend needs Kinova's kortex_api package (pip install the "
                                "kortex_api-*.whl from github.com/Kinovarobotics/kortex releases)") from exc
-        from shared.robot.description import VELOCITY_LIMITS_RAD_S
+        from shared.robot.description import GRIPPER_STROKE_M, VELOCITY_LIMITS_RAD_S
+
+        self._stroke_m = GRIPPER_STROKE_M
 
         self._base_pb2 = Base_pb2
         self.transport = TCPTransport()
@@ -103,8 +111,9 @@ class KortexArm(ArmBackend):
         q = np.radians([a.position for a in fb.actuators])
         dq = np.radians([a.velocity for a in fb.actuators])
         q = (q + np.pi) % (2 * np.pi) - np.pi  # Kortex reports 0…360°
-        grip = fb.interconnect.gripper_feedback.motor[0].position if fb.interconnect.gripper_feedback.motor else 0
-        return MeasuredState(q, dq, float(0.085 * (1 - grip / 100.0)))
+        motors = fb.interconnect.gripper_feedback.motor
+        grip = float(self._stroke_m * (1 - motors[0].position / 100.0)) if motors else float("nan")
+        return MeasuredState(q, dq, grip, time.monotonic())
 
     def send_joint_target(self, q_rad) -> None:
         self._target = np.asarray(q_rad, float)
@@ -124,11 +133,11 @@ class KortexArm(ArmBackend):
         cmd.mode = self._base_pb2.GRIPPER_POSITION
         finger = cmd.gripper.finger.add()
         finger.finger_identifier = 1
-        finger.value = float(np.clip(1.0 - opening_m / 0.085, 0.0, 1.0))
+        finger.value = float(np.clip(1.0 - opening_m / self._stroke_m, 0.0, 1.0))
         self.base.SendGripperCommand(cmd)
 
-    def hold(self) -> None:
-        self.base.Stop()
+    def hold(self, q_rad=None) -> None:
+        self.base.Stop()  # the firmware decelerates and holds; no target needed
 
     def close(self) -> None:
         try:

@@ -1,20 +1,28 @@
-"""The arm controller: every command goes through the safety layer before anything reaches the backend.
+"""The arm controller: every target that reaches the joints passes the safety layer first.
 
-Trajectories are checked whole (every sample, every step, the workspace) before the first target is sent,
-then streamed at their sampling period; the e-stop and the watchdog are checked at every tick.
+Motions (joint goals, TCP goals, primitives) become time-parameterised trajectories from the *measured*
+configuration, checked whole (every sample, the lines between samples, per-tick velocity and acceleration)
+before the first target is sent, then streamed one control tick at a time. At every tick the e-stop, the
+watchdog (a stalled control loop) and the measured state (`StateMonitor`: jumps beyond the velocity limits,
+straying from the command) are checked. Holds and stops send only configurations that passed the same checks.
+Poses are TCP poses in the world frame here; the arm service converts from the arm base frame (Kinova's
+convention) through `ArmMount`, the one place that knows where the arm stands.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from services.arm.backends import ArmBackend
+from services.arm.backends import ArmBackend, MeasuredState
+from shared.robot import description as gen3
 from shared.robot.primitives import Segment
-from shared.robot.safety import EStop, SafetyError, SafetyLimits, SafetyMonitor, Watchdog
-from shared.robot.trajectory import JointTrajectory
+from shared.robot.safety import EStop, SafetyError, SafetyLimits, SafetyMonitor, StateFault, StateMonitor, Watchdog
+from shared.robot.trajectory import JointTrajectory, PlanningError, cartesian_line, joint_move
 
 log = logging.getLogger("d3f.arm")
 
@@ -27,88 +35,136 @@ class ExecutionReport:
 
 
 class ArmController:
+    """Drives `backend` under the safety layer. Thread-safe for `engage_estop` (any thread) and
+    `clear_estop` (the operator's channel); everything else runs in one control thread."""
+
     def __init__(self, backend: ArmBackend, kin, limits: SafetyLimits | None = None, clock=None):
         self.backend = backend
         self.kin = kin
         self.safety = SafetyMonitor(kin, limits)
+        self.limits = self.safety.limits
         self.estop = EStop()
-        import time
+        self.clock = clock or time.monotonic
+        self.watchdog = Watchdog(self.limits.watchdog_timeout_s, self.clock)
+        self.state_monitor = StateMonitor(kin.velocity_limits, self.limits)
+        self._lock = threading.RLock()
+        self._last_target: np.ndarray | None = None  # the last configuration sent (it passed the checks)
+        self._last_good: MeasuredState | None = None  # the last measured state that was believed
+        self.trusted = True
+        self.fault = ""
+        self._held_for_estop = False
+        self.moving = False
 
-        self.watchdog = Watchdog(self.safety.limits.watchdog_timeout_s, clock or time.monotonic)
-        self._last_target: np.ndarray | None = None
+    # -- measured state -------------------------------------------------------------------------------------
+    def measure(self) -> MeasuredState:
+        """Read the backend and check the reading; an implausible one latches the e-stop (a fault) and
+        marks the state untrusted until the operator clears the e-stop."""
+        with self._lock:
+            s = self.backend.read()
+            try:
+                self.state_monitor.check(s.q_rad, s.t_s, self._last_target)
+                if self.trusted:
+                    self._last_good = s
+            except StateFault as exc:
+                if self.trusted:
+                    self.trusted = False
+                    self.fault = str(exc)
+                    log.error("arm state fault: %s", exc)
+                    self.estop.engage(f"state fault: {exc}", "state monitor")
+            return s
 
-    # -- single commands ------------------------------------------------------------------------------------
-    def command_joint_position(self, q_rad, dt_s: float) -> None:
-        """One streamed joint target, dt_s after the previous one; refused before sending if unsafe."""
+    def _trusted_state(self) -> MeasuredState:
+        s = self.measure()
+        if not self.trusted:
+            raise SafetyError(f"measured state is not trusted ({self.fault}); the operator must clear the e-stop")
+        return s
+
+    # -- motions --------------------------------------------------------------------------------------------
+    def move_joints(self, q_goal, speed_scale: float = 1.0, interrupt=None, on_tick=None) -> ExecutionReport:
+        """A synchronised joint-space move from the measured configuration to q_goal (7,) rad."""
         self.estop.check()
-        q_rad = np.asarray(q_rad, dtype=float)
-        self.safety.check_configuration(q_rad)
-        ref = self._last_target if self._last_target is not None else self.backend.read().q_rad
-        self.safety.check_step(ref, q_rad, dt_s)
-        self.backend.send_joint_target(q_rad)
-        self._last_target = q_rad
-        self.watchdog.feed()
+        q_goal = np.asarray(q_goal, dtype=float)
+        self.safety.check_configuration(q_goal)
+        q = self._trusted_state().q_rad
+        traj = joint_move(q, q_goal, self.safety.velocity_limits, self._acc(), speed_scale=speed_scale)
+        return self.execute(traj, interrupt, on_tick)
+
+    def move_tcp(self, pose_world, speed_scale: float = 1.0, interrupt=None, on_tick=None) -> ExecutionReport:
+        """The TCP to pose_world (4, 4, world frame): a straight line when one exists, else a joint move to
+        an IK solution near the measured configuration."""
+        self.estop.check()
+        self.safety.check_pose(pose_world)
+        q = self._trusted_state().q_rad
+        v, a = self.safety.velocity_limits, self._acc()
+        try:
+            traj = cartesian_line(self.kin, q, pose_world, v_max=v, a_max=a, speed_scale=speed_scale)
+        except PlanningError:
+            res = self.kin.ik(pose_world, q)
+            if not res.success:
+                raise PlanningError(f"pose unreachable: {res.message}") from None
+            traj = joint_move(q, res.q, v, a, speed_scale=speed_scale)
+        return self.execute(traj, interrupt, on_tick)
+
+    def _acc(self) -> np.ndarray:
+        return np.full(7, self.limits.acceleration_rad_s2)
 
     def command_gripper(self, opening_m: float) -> None:
         self.estop.check()
-        if not np.isfinite(opening_m) or not (-1e-9 <= opening_m <= 0.0851):
-            raise SafetyError(f"gripper opening {opening_m} outside 0 … 0.085 m")
+        if not np.isfinite(opening_m) or not (0.0 <= opening_m <= gen3.GRIPPER_STROKE_M + 1e-9):
+            raise SafetyError(f"gripper opening {opening_m} m outside 0 … {gen3.GRIPPER_STROKE_M} m")
         self.backend.send_gripper(float(opening_m))
 
-    def tick(self) -> bool:
-        """Call periodically: stops the arm (hold) when the watchdog has expired. Returns True if stopped."""
-        if self.watchdog.expired():
-            log.warning("watchdog: no command for %.2f s, holding position", self.watchdog.timeout_s)
-            self.stop()
-            return True
-        return False
-
-    def stop(self) -> None:
-        self.backend.hold()
-        self._last_target = None
-        self.watchdog.disarm()
-
-    def engage_estop(self, reason: str = "e-stop") -> None:
-        self.estop.engage(reason)
-        self.stop()
-
-    def clear_estop(self) -> None:
-        self.estop.clear()
-
-    # -- trajectories ---------------------------------------------------------------------------------------
-    def execute(self, traj: JointTrajectory, interrupt=None) -> ExecutionReport:
-        """Check the whole trajectory, then stream it; `interrupt()` → reason string to abort (e.g. a
-        watchdog or an external stop). Raises SafetyError, with no motion, when the check fails."""
+    def execute(self, traj: JointTrajectory, interrupt=None, on_tick=None) -> ExecutionReport:
+        """Check the whole trajectory against the measured state, then stream it one sample per tick.
+        `interrupt()` → a reason string aborts (an external stop); `on_tick(state)` sees every measured state.
+        Raises SafetyError, with no motion, when the check fails."""
         self.estop.check()
-        state = self.backend.read()
+        state = self._trusted_state()
         self.safety.check_trajectory(traj, state.q_rad)
-        self._last_target = traj.q_rad[0]
         dts = np.diff(traj.times_s)
-        for k in range(1, len(traj.q_rad)):
-            reason = interrupt() if interrupt is not None else None
-            if self.estop.engaged:
-                reason = f"e-stop: {self.estop.reason}"
-            if reason:
-                self.stop()
-                return ExecutionReport(False, reason, k)
-            self.backend.send_joint_target(traj.q_rad[k])
-            self._last_target = traj.q_rad[k]
+        self.moving = True
+        try:
             self.watchdog.feed()
-            self.backend.advance(float(dts[k - 1]))
-        return ExecutionReport(True, "done", len(traj.q_rad))
+            for k in range(1, len(traj.q_rad)):
+                reason = interrupt() if interrupt is not None else None
+                if self.watchdog.expired():
+                    reason = f"watchdog: control loop stalled for more than {self.watchdog.timeout_s:.2f} s"
+                state = self.measure()
+                if on_tick is not None:
+                    on_tick(state)
+                if self.estop.engaged:
+                    reason = f"e-stop: {self.estop.reason}"
+                if reason:
+                    self.stop(reason)
+                    return ExecutionReport(False, reason, k)
+                self._send(traj.q_rad[k])
+                self.watchdog.feed()
+                self.backend.advance(float(dts[k - 1]))
+            return ExecutionReport(True, "done", len(traj.q_rad))
+        finally:
+            self.moving = False
+            self.watchdog.disarm()
+
+    def _send(self, q_checked: np.ndarray) -> None:
+        self.backend.send_joint_target(q_checked)
+        self._last_target = np.array(q_checked, dtype=float)
 
     def run_segments(self, segments: list[Segment], settle_s: float = 0.3) -> ExecutionReport:
-        """Execute a primitive. Each trajectory is re-anchored at the measured position if the arm lags."""
+        """Execute a primitive. A trajectory that no longer starts at the measured configuration (the arm
+        lags its plan) gets a checked joint move to its start first."""
         ticks = 0
         for seg in segments:
             if seg.gripper_opening_m is not None:
                 self.command_gripper(seg.gripper_opening_m)
             if seg.trajectory is not None:
                 traj = seg.trajectory
-                q_now = self.backend.read().q_rad
+                q_now = self._trusted_state().q_rad
                 if np.abs(traj.q_rad[0] - q_now).max() > 1e-3:
-                    traj = JointTrajectory(traj.times_s.copy(), traj.q_rad.copy())
-                    traj.q_rad[0] = q_now
+                    lead = joint_move(q_now, traj.q_rad[0], self.safety.velocity_limits, self._acc())
+                    rep = self.execute(lead)
+                    ticks += rep.ticks
+                    if not rep.completed:
+                        return ExecutionReport(False, f"{seg.label}: {rep.reason}", ticks)
                 rep = self.execute(traj)
                 ticks += rep.ticks
                 if not rep.completed:
@@ -116,3 +172,59 @@ class ArmController:
             if seg.hold_s > 0 or seg.trajectory is not None:
                 self.backend.advance(max(seg.hold_s, settle_s if seg.trajectory is not None else 0))
         return ExecutionReport(True, "done", ticks)
+
+    # -- stopping -------------------------------------------------------------------------------------------
+    def hold_target(self) -> np.ndarray | None:
+        """Where to hold: the measured configuration if it is believed and safe, else the last target sent
+        (it passed every check), else nothing (the arm keeps what it was given)."""
+        candidates = []
+        if self.trusted:
+            s = self.measure()
+            if self.trusted:
+                candidates.append(s.q_rad)
+        if self._last_target is not None:
+            candidates.append(self._last_target)
+        elif self._last_good is not None:
+            candidates.append(self._last_good.q_rad)
+        for q in candidates:
+            try:
+                self.safety.check_configuration(q)
+                return np.asarray(q, dtype=float)
+            except SafetyError as exc:
+                log.warning("not holding at %s: %s", np.round(q, 3).tolist(), exc)
+        return None
+
+    def stop(self, reason: str = "stop") -> None:
+        """Stop moving: the backend holds a checked configuration (or stops on its own, e.g. Kortex Stop)."""
+        q = self.hold_target()
+        self.backend.hold(q)
+        if q is not None:
+            self._last_target = q
+        if self.estop.engaged:
+            self._held_for_estop = True
+        self.watchdog.disarm()
+        log.info("holding (%s)", reason)
+
+    def tick(self) -> MeasuredState:
+        """Call once per control period when no motion runs: checks the state, holds once after an e-stop
+        engaged from another thread, returns the measured state."""
+        s = self.measure()
+        if self.estop.engaged and not self._held_for_estop:
+            self.stop(f"e-stop: {self.estop.reason}")
+        return s
+
+    def engage_estop(self, reason: str = "e-stop", source: str = "local") -> None:
+        """Latch the e-stop (any thread); a running motion stops at its next tick, an idle arm at the next
+        `tick`."""
+        self.estop.engage(reason, source)
+
+    def clear_estop(self, source: str) -> None:
+        """Re-arm only: nothing is sent; the next motion plans from the measured configuration. The state
+        monitor restarts from the next reading."""
+        with self._lock:
+            self.estop.clear(source)
+            self.state_monitor.reset()
+            self.trusted, self.fault = True, ""
+            self._held_for_estop = False
+            self._last_target = None
+            self._last_good = None

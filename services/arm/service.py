@@ -1,17 +1,20 @@
-"""Arm service: config → session → commands (planner, users) → safety layer → joint targets → arm.
+"""Arm service: config → session → commands (planner, users) → age check → safety layer → arm.
 
-Commands arrive on `arm_command`; joint targets leave on `joint_target` for the sim (or go to the Kortex
-API directly with backend type kortex). Every refusal is published on the errors key with its reason.
-Commands run in this service's worker thread, never in a Zenoh callback.
+Commands arrive on `arm_command`: joint goals, TCP goals in the arm base frame (Kinova's convention), gripper,
+stop and e-stop. Stale, future-stamped or excess commands are dropped and counted. Every motion becomes a
+checked trajectory from the measured configuration, streamed as joint targets on `joint_target` for the sim
+(or sent to the Kortex API with backend type kortex). Refusals and drops go to the errors key, e-stop events
+to the safety key with their source. Commands run in this service's control thread, never in a Zenoh
+callback. The e-stop is cleared only through the operator's Unix socket on this host (`d3f arm clear-estop`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import queue
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -21,10 +24,14 @@ from services.common import Heartbeats, service_main
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.messages import ArmCommand, ArmState
+from shared.messages import ArmCommand, ArmState, SafetyEvent
+from shared.robot import description as gen3
+from shared.robot.commands import CommandInbox
 from shared.robot.kinematics import Gen3Kinematics
+from shared.robot.mount import ArmMount
+from shared.robot.operator import OperatorServer, default_socket_path
 from shared.robot.safety import SafetyError, SafetyLimits
-from shared.robot.trajectory import PlanningError, cartesian_line, joint_move
+from shared.robot.trajectory import PlanningError
 
 log = logging.getLogger("d3f.arm")
 
@@ -34,9 +41,15 @@ class ArmServiceConfig:
     rig: str = "default"
     arm_id: str = "gen3"
     backend: dict = dataclasses.field(default_factory=lambda: {"type": "sim"})
-    base_xyz_m: list = dataclasses.field(default_factory=lambda: [-0.55, 0.0, 0.0])  # arm base in the world
+    # The calibrated arm mount: base_link in the world, position (m) and roll-pitch-yaw (rad).
+    base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
+    base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     rate_hz: float = 100.0
     speed_scale: float = 0.5
+    max_command_age_s: float = 0.2  # older commands are dropped, never executed late
+    future_tolerance_s: float = 0.05  # commands stamped further ahead than this (a wrong clock) are dropped
+    command_queue: int = 8  # commands waiting behind the motion in progress; more are dropped
+    operator_socket: str = ""  # the operator's local channel; "" = default_socket_path(rig, arm_id)
     limits: dict = dataclasses.field(default_factory=dict)  # SafetyLimits fields
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
@@ -45,10 +58,17 @@ class ArmServiceConfig:
         unknown = set(self.limits) - known
         if unknown:
             raise ValueError(f"limits: unknown keys {sorted(unknown)} (known: {sorted(known)})")
-        if len(self.base_xyz_m) != 3:
-            raise ValueError("base_xyz_m must be [x, y, z] in metres")
+        SafetyLimits(**self.limits).validate()
+        ArmMount(self.base_xyz_m, self.base_rpy_rad)  # raises on a malformed mount
         if not 0 < self.speed_scale <= 1:
             raise ValueError(f"speed_scale must be in (0, 1], got {self.speed_scale}")
+        if not 1 <= self.rate_hz <= 1000:
+            raise ValueError(f"rate_hz must be in [1, 1000], got {self.rate_hz}")
+        if not (self.max_command_age_s > 0 and self.future_tolerance_s >= 0 and self.command_queue >= 1):
+            raise ValueError("max_command_age_s must be > 0, future_tolerance_s ≥ 0, command_queue ≥ 1")
+
+    def socket_path(self) -> Path:
+        return Path(self.operator_socket) if self.operator_socket else default_socket_path(self.rig, self.arm_id)
 
 
 class BusSimArm(ArmBackend):
@@ -57,6 +77,7 @@ class BusSimArm(ArmBackend):
     def __init__(self, bus: Bus, rig: str, arm_id: str, wait_s: float = 10.0):
         self.bus, self.rig, self.arm_id = bus, rig, arm_id
         self._state: ArmState | None = None
+        self._arrival_s = 0.0
         self._cond = threading.Condition()
         bus.subscribe(keys.hardware_state(rig, arm_id), self._on_state, expected=ArmState)
         with self._cond:
@@ -68,12 +89,15 @@ class BusSimArm(ArmBackend):
     def _on_state(self, key, msg: ArmState):
         with self._cond:
             self._state = msg
+            self._arrival_s = time.monotonic()
             self._cond.notify_all()
 
     def read(self) -> MeasuredState:
+        """The latest hardware state; its time is when it arrived here (the sender's stamp is not trusted)."""
         with self._cond:
-            s = self._state
-        return MeasuredState(np.array(s.joint_positions), np.array(s.joint_velocities), s.gripper_opening_m)
+            s, t = self._state, self._arrival_s
+        opening = s.gripper_opening_m if s.gripper_known else float("nan")
+        return MeasuredState(np.array(s.joint_positions), np.array(s.joint_velocities), opening, t)
 
     def _send(self, **kw):
         self._seq += 1
@@ -97,89 +121,173 @@ def make_backend(spec: dict, bus: Bus, cfg: ArmServiceConfig) -> ArmBackend:
     raise ValueError(f"arm backend type {kind!r} unknown; available: sim, {', '.join(BACKENDS)}")
 
 
-def handle_command(ctl: ArmController, kin, cmd: ArmCommand, state: dict, speed_scale: float, stop_flag) -> None:
-    """Carry out one command; raises SafetyError / PlanningError (reported by the caller)."""
-    if cmd.kind == "estop":
-        ctl.engage_estop(f"commanded by {cmd.rig}")
-    elif cmd.kind == "clear_estop":
-        ctl.clear_estop()
-    elif cmd.kind == "stop":
-        ctl.stop()
-    elif cmd.kind == "gripper":
-        ctl.command_gripper(cmd.gripper_opening_m)
-    elif cmd.kind == "joint_position":
-        now = time.monotonic()
-        dt = now - state.get("last_stream", now - 0.01)
-        state["last_stream"] = now
-        ctl.command_joint_position(cmd.joint_positions, max(dt, 1e-3))
-    elif cmd.kind == "cartesian_pose":
-        ctl.safety.check_pose(cmd.pose)
-        q = ctl.backend.read().q_rad
-        scale = speed_scale * cmd.max_velocity_scale
+def _sender(cmd: ArmCommand) -> str:
+    return f"bus: {cmd.source or 'unnamed sender'} (rig {cmd.rig}, seq {cmd.seq})"
+
+
+class ArmService:
+    """The arm process: bus commands → age check → safety layer (controller) → backend; state and safety
+    events out; the operator's socket for clearing the e-stop. `run` is its control loop."""
+
+    def __init__(self, cfg: ArmServiceConfig, bus: Bus):
+        self.cfg, self.bus = cfg, bus
+        self.mount = ArmMount(cfg.base_xyz_m, cfg.base_rpy_rad)
+        self.kin = Gen3Kinematics(mount=self.mount)
+        self.backend = make_backend(cfg.backend, bus, cfg)
+        self.ctl = ArmController(self.backend, self.kin, SafetyLimits(**cfg.limits))
+        self.inbox = CommandInbox(cfg.max_command_age_s, cfg.command_queue, cfg.future_tolerance_s)
+        self.urgent = threading.Event()  # a stop or e-stop: interrupts the motion at its next tick
+        self.executed = 0
+        self._state_seq = self._event_seq = 0
+        self._last_drop_report = 0.0
+        self.command_key = keys.arm_command(cfg.rig, cfg.arm_id)
+        self.ctl.estop.listeners.append(self._on_estop_event)
+        bus.subscribe(self.command_key, self._on_command, expected=ArmCommand)
+        self.operator = OperatorServer(cfg.socket_path(), self._on_operator)
+
+    # -- inputs (bus and operator threads) ------------------------------------------------------------------
+    def _on_command(self, key, cmd: ArmCommand) -> None:
+        if cmd.arm_id != self.cfg.arm_id or cmd.rig != self.cfg.rig:
+            self.bus.report_error(key, f"{cmd.kind} refused: addressed to rig {cmd.rig!r} arm {cmd.arm_id!r}, "
+                                       f"this is rig {self.cfg.rig!r} arm {self.cfg.arm_id!r}")
+            return
+        if cmd.kind == "estop":  # open to every client, whatever its stamp
+            self.ctl.engage_estop("commanded", _sender(cmd))
+            self.urgent.set()
+            self.inbox.flush()
+            return
+        if cmd.kind == "stop":
+            self.urgent.set()
+            self.inbox.flush()  # a stop cancels what was waiting too
+            return
+        self.inbox.put(cmd)
+
+    def _on_operator(self, command: str, source: str) -> dict:
+        estop = self.ctl.estop
+        if command == "status":
+            return {"ok": True, "message": "e-stop engaged" if estop.engaged else "armed", "estop": estop.engaged,
+                    "reason": estop.reason, "trusted": self.ctl.trusted}
+        if command == "estop":
+            self.ctl.engage_estop("operator", source)
+            self.urgent.set()
+            self.inbox.flush()
+            return {"ok": True, "message": "e-stop engaged"}
+        if not estop.engaged:
+            return {"ok": False, "message": "the e-stop is not engaged"}
+        was = estop.reason
+        self.inbox.flush()  # commands sent while stopped never run after the clear
+        self.ctl.clear_estop(source)
+        return {"ok": True, "message": f"e-stop cleared (was: {was}); the arm did not move and plans its next "
+                                       f"motion from the measured configuration"}
+
+    def _on_estop_event(self, ev) -> None:
+        what = "estop_engaged" if ev.engaged else "estop_cleared"
+        (log.error if ev.engaged else log.warning)("%s by %s: %s", what, ev.source, ev.reason)
+        self._event_seq += 1
         try:
-            traj = cartesian_line(kin, q, cmd.pose, speed_scale=scale)
-        except PlanningError:
-            res = kin.ik(cmd.pose, q)
-            if not res.success:
-                raise PlanningError(f"pose unreachable: {res.message}") from None
-            traj = joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits, speed_scale=scale)
-        rep = ctl.execute(traj, interrupt=lambda: "stopped" if stop_flag.is_set() else None)
+            self.bus.publish(keys.arm_safety(self.cfg.rig, self.cfg.arm_id),
+                             SafetyEvent(rig=self.cfg.rig, seq=self._event_seq, stamp_ns=ev.stamp_ns,
+                                         arm_id=self.cfg.arm_id, event=what, source=ev.source[:200],
+                                         reason=ev.reason[:2000]))
+        except Exception:
+            log.exception("could not publish the safety event")
+        if ev.engaged and ev.source == "state monitor":
+            self.bus.report_error(keys.hardware_state(self.cfg.rig, self.cfg.arm_id),
+                                  f"measured state not trusted, e-stop latched: {ev.reason}")
+
+    # -- control thread -------------------------------------------------------------------------------------
+    def _interrupt(self):
+        return "stop commanded" if self.urgent.is_set() else None
+
+    def handle(self, cmd: ArmCommand) -> None:
+        """Carry out one fresh command; raises SafetyError / PlanningError / ValueError when refused."""
+        scale = self.cfg.speed_scale * cmd.max_velocity_scale
+        if cmd.kind == "gripper":
+            self.ctl.command_gripper(cmd.gripper_opening_m)
+            return
+        if cmd.kind == "joint_position":
+            rep = self.ctl.move_joints(cmd.joint_positions, scale, self._interrupt, self.publish_state)
+        elif cmd.kind == "cartesian_pose":
+            rep = self.ctl.move_tcp(self.mount.to_world(cmd.pose), scale, self._interrupt, self.publish_state)
+        else:
+            raise ValueError(f"{cmd.kind} is not a motion command")
+        self.executed += 1
         if not rep.completed:
             log.warning("motion interrupted: %s", rep.reason)
+
+    def publish_state(self, s) -> None:
+        ctl = self.ctl
+        mode = "fault" if not ctl.trusted else "estop" if ctl.estop.engaged else "moving" if ctl.moving else "ready"
+        known = bool(np.isfinite(s.gripper_opening_m))
+        self._state_seq += 1
+        self.bus.publish(keys.arm_state(self.cfg.rig, self.cfg.arm_id),
+                         ArmState(rig=self.cfg.rig, seq=self._state_seq, stamp_ns=time.time_ns(),
+                                  arm_id=self.cfg.arm_id, mode=mode, estop=ctl.estop.engaged, trusted=ctl.trusted,
+                                  gripper_known=known,
+                                  gripper_opening_m=float(np.clip(s.gripper_opening_m, 0, gen3.GRIPPER_STROKE_M))
+                                  if known else 0.0,
+                                  commands_executed=self.executed, commands_dropped=self.inbox.total.total,
+                                  joint_positions=np.asarray(s.q_rad, float),
+                                  joint_velocities=np.asarray(s.dq_rad_s, float),
+                                  tcp_pose=self.kin.fk_base(s.q_rad)))
+
+    def _report_drops(self) -> None:
+        now = time.monotonic()
+        if now - self._last_drop_report < 1.0:
+            return
+        drops = self.inbox.unreported()
+        if drops is None:
+            return
+        self._last_drop_report = now
+        self.bus.report_error(self.command_key,
+                              f"dropped {drops.total} arm commands (stale: {drops.stale} older than "
+                              f"{self.cfg.max_command_age_s} s, future-stamped: {drops.future}, queue full: "
+                              f"{drops.full}, cancelled by stop/e-stop: {drops.flushed}); "
+                              f"{self.inbox.total.total} in all")
+
+    def step(self) -> None:
+        """One control period: a pending stop, then at most one command, then the state."""
+        if self.urgent.is_set():
+            self.urgent.clear()
+            self.ctl.stop("stop commanded")
+        cmd = self.inbox.take(timeout_s=1.0 / self.cfg.rate_hz)
+        if cmd is not None:
+            try:
+                self.ctl.estop.check()
+                self.handle(cmd)
+            except (SafetyError, PlanningError, ValueError) as exc:
+                self.bus.report_error(self.command_key, f"{cmd.kind} refused: {exc}")
+            except Exception as exc:  # a backend failure: stop the arm, report, keep serving
+                log.exception("%s failed", cmd.kind)
+                self.bus.report_error(self.command_key, f"{cmd.kind} failed: {type(exc).__name__}: {exc}")
+                self.ctl.stop("command failed")
+        s = self.ctl.tick()
+        self.publish_state(s)
+        self._report_drops()
+
+    def close(self) -> None:
+        self.operator.close()
+        try:
+            self.ctl.stop("service stopping")
+        finally:
+            self.backend.close()
 
 
 def run(cfg: ArmServiceConfig, stop: threading.Event, bus: Bus | None = None) -> None:
     own_bus = bus is None
     bus = bus or Bus(cfg.bus, cfg.rig, "arm")
-    base = np.eye(4)
-    base[:3, 3] = cfg.base_xyz_m
-    kin = Gen3Kinematics(base_to_world=base)
-    backend = make_backend(cfg.backend, bus, cfg)
-    limits = SafetyLimits(**cfg.limits)
-    limits.base_xy_m = tuple(cfg.base_xyz_m[:2])
-    ctl = ArmController(backend, kin, limits)
-    commands: queue.Queue = queue.Queue(maxsize=256)
-    urgent = threading.Event()
-
-    def on_command(key, cmd: ArmCommand):
-        if cmd.arm_id != cfg.arm_id:
-            return
-        if cmd.kind in ("estop", "stop"):
-            urgent.set()  # interrupts a running motion at its next tick
-            if cmd.kind == "estop":
-                ctl.estop.engage("commanded")
-        try:
-            commands.put_nowait(cmd)
-        except queue.Full:
-            bus.report_error(key, "arm command queue full; command dropped")
-
-    bus.subscribe(keys.arm_command(cfg.rig, cfg.arm_id), on_command, expected=ArmCommand)
-    beats = Heartbeats(bus, "arm", status=lambda: "estop" if ctl.estop.engaged else "ok")
-    stream_state: dict = {}
-    seq = 0
+    service = None
+    beats = None
     try:
+        service = ArmService(cfg, bus)
+        beats = Heartbeats(bus, "arm", status=lambda: "estop" if service.ctl.estop.engaged else "ok")
         while not stop.is_set():
-            try:
-                cmd = commands.get(timeout=1.0 / cfg.rate_hz)
-                if cmd.kind not in ("estop", "stop"):
-                    urgent.clear()
-                try:
-                    handle_command(ctl, kin, cmd, stream_state, cfg.speed_scale, urgent)
-                except (SafetyError, PlanningError, ValueError) as exc:
-                    bus.report_error(keys.arm_command(cfg.rig, cfg.arm_id), f"{cmd.kind} refused: {exc}")
-            except queue.Empty:
-                pass
-            ctl.tick()
-            s = backend.read()
-            seq += 1
-            bus.publish(keys.arm_state(cfg.rig, cfg.arm_id),
-                        ArmState(rig=cfg.rig, seq=seq, stamp_ns=time.time_ns(), arm_id=cfg.arm_id,
-                                 mode="estop" if ctl.estop.engaged else "ready", estop=ctl.estop.engaged,
-                                 gripper_opening_m=s.gripper_opening_m, joint_positions=s.q_rad,
-                                 joint_velocities=s.dq_rad_s, flange_pose=kin.fk(s.q_rad, "end_effector_link")))
+            service.step()
     finally:
-        beats.stop()
-        backend.close()
+        if beats is not None:
+            beats.stop()
+        if service is not None:
+            service.close()
         if own_bus:
             bus.close()
 

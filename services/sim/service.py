@@ -1,6 +1,8 @@
 """Sim service: owns physics and rendering of a task episode; publishes what real cameras and a real arm
 would (RgbdFrame per camera, ground-truth InstanceMasks labelled sim-oracle, the goal, the arm's measured
-state) and accepts the arm service's joint targets and gripper commands."""
+state with the TCP in the arm base frame) and accepts joint targets and gripper commands. Like the real
+arm's firmware it enforces the joint position and velocity limits and its protection zones whoever sends the
+target (`services.sim.firmware`); refusals go to the errors key."""
 
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import ArmCommand, ArmState, Goal
+from shared.robot import description as gen3
+from shared.robot.description import TCP_LINK
 
 log = logging.getLogger("d3f.sim")
 
@@ -26,34 +30,44 @@ class SimServiceConfig:
     task: str = "rearrange"
     seed: int = 0
     goal_style: str = "same"
-    camera_rate_hz: float = 1.0
+    camera_rate_hz: float = 1.0  # 0: no cameras (an arm-only simulation)
     state_rate_hz: float = 50.0
     depth_noise_std_m: float = 0.0
     depth_hole_fraction: float = 0.0
     publish_masks: bool = True
+    # Where the simulated arm really stands (the arm service's config holds its calibration of this).
+    arm_base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
+    arm_base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     max_frame_sets: int = 0  # 0 = until stopped
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
 
 def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
     from services.sim.episode import build_episode_worlds
+    from services.sim.firmware import FirmwareRefusal
     from services.sim.world import SimConfig
 
     ep, world, goal = build_episode_worlds(cfg.task, cfg.seed, cfg.goal_style,
                                            SimConfig(seed=cfg.seed, depth_noise_std_m=cfg.depth_noise_std_m,
-                                                     depth_hole_fraction=cfg.depth_hole_fraction))
+                                                     depth_hole_fraction=cfg.depth_hole_fraction,
+                                                     arm_base_xyz_m=tuple(cfg.arm_base_xyz_m),
+                                                     arm_base_rpy_rad=tuple(cfg.arm_base_rpy_rad)))
     own_bus = bus is None
     bus = bus or Bus(cfg.bus, cfg.rig, "sim")
     lock = threading.Lock()
 
     def on_target(key, cmd: ArmCommand):
         with lock:
-            if cmd.kind == "joint_position":
-                world.set_arm_target(cmd.joint_positions)
-            elif cmd.kind == "gripper":
-                world.set_gripper(cmd.gripper_opening_m)
-            else:
-                bus.report_error(key, f"the simulated arm takes joint_position and gripper targets, not {cmd.kind}")
+            try:
+                if cmd.kind == "joint_position":
+                    world.set_arm_target(cmd.joint_positions)
+                elif cmd.kind == "gripper":
+                    world.set_gripper(cmd.gripper_opening_m)
+                else:
+                    bus.report_error(key, f"the simulated arm takes joint_position and gripper targets, "
+                                          f"not {cmd.kind}")
+            except FirmwareRefusal:
+                pass  # recorded by the firmware, reported from the loop below
 
     bus.subscribe(keys.joint_target(cfg.rig, cfg.arm_id), on_target, expected=ArmCommand)
     beats = Heartbeats(bus, "sim")
@@ -71,14 +85,21 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
             with lock:
                 world.step(period)
                 s = world.arm_state()
-                flange = world.body_pose("end_effector_link")
+                tcp_base = world.mount.to_base(world.body_pose(TCP_LINK))
+                refusals = list(world.firmware.refusals)
+                world.firmware.refusals.clear()
+            for reason in refusals[:4]:  # a flood of refused targets is summarised, not echoed
+                bus.report_error(keys.joint_target(cfg.rig, cfg.arm_id), f"arm firmware: {reason}")
+            if len(refusals) > 4:
+                bus.report_error(keys.joint_target(cfg.rig, cfg.arm_id),
+                                 f"arm firmware: {len(refusals) - 4} more targets refused")
             state_seq += 1
             if state_seq % max(1, int(round(1 / (cfg.state_rate_hz * period)))) == 0:
                 bus.publish(keys.hardware_state(cfg.rig, cfg.arm_id),
                             ArmState(rig=cfg.rig, seq=state_seq, stamp_ns=time.time_ns(), arm_id=cfg.arm_id,
                                      mode="sim", gripper_opening_m=s.gripper_opening_m, joint_positions=s.q_rad,
-                                     joint_velocities=s.dq_rad_s, flange_pose=flange))
-            if t0 >= next_frame:
+                                     joint_velocities=s.dq_rad_s, tcp_pose=tcp_base))
+            if cfg.camera_rate_hz > 0 and t0 >= next_frame:
                 next_frame = t0 + 1.0 / cfg.camera_rate_hz
                 with lock:
                     rendered = world.render_all()

@@ -1,7 +1,9 @@
 """The simulated tabletop in MuJoCo: a table, the Kinova Gen3 (imported from the project's URDF), four RGB-D
 cameras around the workspace and procedural objects.
 
-World frame: z up, the table top is the plane z = 0, the arm base stands on it at `arm_base_xyz_m`.
+World frame: z up, the table top is the plane z = 0, the arm base stands on it at `arm_base_xyz_m` turned by
+`arm_base_rpy_rad` (one `ArmMount`, the same conversion the arm service uses). The arm follows joint targets
+through `ArmFirmware`, which enforces the joint position and velocity limits and the protection zones itself.
 Cameras follow OpenCV conventions outside this module: `world_to_camera` (4, 4) maps world points into
 a frame with x right, y down, z forward; intrinsics are pixels with pixel centres at integer coordinates.
 Rendering is offscreen (set MUJOCO_GL=egl before the first import of mujoco to render on CPU).
@@ -14,8 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.sim.firmware import ArmFirmware, FirmwareConfig
 from services.sim.objects import ObjectSpec
 from shared.robot import description as gen3
+from shared.robot.mount import ArmMount
 
 ARM_PREFIX = "arm/"
 
@@ -36,7 +40,9 @@ class SimConfig:
     depth_hole_fraction: float = 0.0  # random pixels with no depth
     timestep_s: float = 0.002
     control_period_s: float = 0.01
-    arm_base_xyz_m: tuple = (-0.55, 0.0, 0.0)
+    arm_base_xyz_m: tuple = gen3.DEFAULT_BASE_XYZ_M
+    arm_base_rpy_rad: tuple = gen3.DEFAULT_BASE_RPY_RAD
+    firmware: FirmwareConfig = field(default_factory=FirmwareConfig)
     table_half_extents_m: tuple = (0.65, 0.5)
     home_q_rad: tuple = (0.0, 0.35, math.pi, -2.2, 0.0, -1.0, math.pi / 2)
     seed: int = 0
@@ -112,7 +118,9 @@ def build_spec(cfg: SimConfig, objects: list[ObjectSpec]):
                   quat=look_at_quat_mujoco(cfg.reference_eye_m, cfg.reference_target_m), fovy=cfg.fovy_deg)
 
     arm = mujoco.MjSpec.from_file(str(gen3.URDF_PATH))
-    frame = wb.add_frame(pos=list(cfg.arm_base_xyz_m))
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, ArmMount(cfg.arm_base_xyz_m, cfg.arm_base_rpy_rad).base_to_world[:3, :3].reshape(-1))
+    frame = wb.add_frame(pos=list(cfg.arm_base_xyz_m), quat=quat.tolist())
     frame.attach_body(arm.body("base_link"), ARM_PREFIX, "")
     for body in spec.bodies:
         if body.name.startswith(ARM_PREFIX):
@@ -212,6 +220,10 @@ class SimWorld:
         self.camera_ids = [f"camera_{i}" for i in range(len(self.cfg.camera_azimuths_deg))]
         self._renderer = None
         self._rng = np.random.default_rng(self.cfg.seed)
+        from shared.robot.kinematics import Gen3Kinematics
+
+        self.mount = ArmMount(self.cfg.arm_base_xyz_m, self.cfg.arm_base_rpy_rad)
+        self.firmware = ArmFirmware(Gen3Kinematics(mount=self.mount), self.cfg.firmware)
         self.reset()
 
     # -- state ----------------------------------------------------------------------------------------------
@@ -222,6 +234,7 @@ class SimWorld:
         q = np.asarray(self.cfg.home_q_rad if q_rad is None else q_rad, dtype=float)
         self.data.qpos[self._arm_qpos] = q
         self.data.ctrl[self._arm_act] = q
+        self.firmware.reset(q)
         self.data.ctrl[self._finger_act] = gen3.FINGER_STROKE_M
         self.data.qpos[self._finger_qpos] = gen3.FINGER_STROKE_M
         for k, o in enumerate(self.objects):
@@ -259,18 +272,17 @@ class SimWorld:
         mujoco.mj_forward(self.model, self.data)
 
     def arm_state(self) -> ArmJointState:
+        opening = float(np.clip(self.data.qpos[self._finger_qpos].sum(), 0.0, gen3.GRIPPER_STROKE_M))
         return ArmJointState(self.data.qpos[self._arm_qpos].copy(), self.data.qvel[self._arm_dof].copy(),
-                             float(self.data.qpos[self._finger_qpos].sum()),
-                             self.data.ctrl[self._arm_act].copy())
+                             opening, self.firmware.goal.copy())
 
     def set_arm_target(self, q_rad) -> None:
-        q = np.asarray(q_rad, dtype=float)
-        if q.shape != (7,) or not np.isfinite(q).all():
-            raise ValueError(f"arm target must be 7 finite joint angles, got {q}")
-        self.data.ctrl[self._arm_act] = q
+        """A joint target (7,) rad, as the firmware takes it: refused (FirmwareRefusal) outside the joint
+        limits, then approached at most at the velocity limits, halted at a protection zone."""
+        self.firmware.request(q_rad)
 
     def set_gripper(self, opening_m: float) -> None:
-        """Distance between the fingers, 0 (closed) … 0.085 m (open)."""
+        """Distance between the fingers, 0 (closed) … GRIPPER_STROKE_M (open)."""
         if not np.isfinite(opening_m):
             raise ValueError("gripper opening must be finite")
         half = float(np.clip(opening_m / 2, 0.0, gen3.FINGER_STROKE_M))
@@ -279,8 +291,19 @@ class SimWorld:
     def step(self, seconds: float | None = None) -> None:
         import mujoco
 
-        n = max(1, int(round((seconds or self.cfg.control_period_s) / self.model.opt.timestep)))
-        mujoco.mj_step(self.model, self.data, nstep=n)
+        ts = self.model.opt.timestep
+        n = max(1, int(round((seconds or self.cfg.control_period_s) / ts)))
+        per = max(1, int(round(self.cfg.control_period_s / ts)))
+        while n > 0:
+            k = min(per, n)
+            rows = self.firmware.advance(k * ts, k)
+            if rows is None:
+                mujoco.mj_step(self.model, self.data, nstep=k)
+            else:
+                for row in rows:
+                    self.data.ctrl[self._arm_act] = row
+                    mujoco.mj_step(self.model, self.data)
+            n -= k
 
     def settle(self, seconds: float = 0.5) -> None:
         self.step(seconds)
@@ -296,9 +319,7 @@ class SimWorld:
     @property
     def base_transform(self) -> np.ndarray:
         """(4, 4) arm base→world."""
-        out = np.eye(4)
-        out[:3, 3] = self.cfg.arm_base_xyz_m
-        return out
+        return self.mount.base_to_world
 
     # -- cameras --------------------------------------------------------------------------------------------
     def intrinsics(self, camera: str) -> np.ndarray:

@@ -41,12 +41,18 @@ FLANGE_LINK = "end_effector_link"
 TCP_LINK = "tool_frame"
 FINGER_JOINTS = ["left_finger_joint", "right_finger_joint"]
 FINGER_STROKE_M = 0.0425  # per finger; 85 mm between fully open fingers
+GRIPPER_STROKE_M = 2 * FINGER_STROKE_M  # distance between the fingers when fully open (m)
 GRIPPER_BASE_LENGTH_M = 0.075
 FINGER_LENGTH_M = 0.05
 TCP_OFFSET_M = GRIPPER_BASE_LENGTH_M + FINGER_LENGTH_M * 0.6  # from the flange, along its z
 LINK_RADII_M = [0.05, 0.045, 0.045, 0.04, 0.04, 0.035, 0.035, 0.035]
 
 URDF_PATH = Path(__file__).with_name("gen3.urdf")
+
+# Where the arm base stands in the world of the simulated rig (table top z = 0, workspace centred on the
+# origin): position (m) and roll-pitch-yaw (rad). A real rig states its calibrated mount in deploy/arm.yaml.
+DEFAULT_BASE_XYZ_M = (-0.55, 0.0, 0.0)
+DEFAULT_BASE_RPY_RAD = (0.0, 0.0, 0.0)
 
 
 def _fmt(v) -> str:

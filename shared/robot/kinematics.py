@@ -1,7 +1,8 @@
 """Kinematics of the Gen3 with Pinocchio: forward kinematics, Jacobians and damped-least-squares IK.
 
-All poses are (4, 4) transforms in the arm base frame (base_link) unless a `base_to_world` is given to the
-model; joint vectors are the 7 arm angles in radians (the fingers are locked out of the arm model).
+`fk`, `all_frames`, `jacobian` and `ik` work in the world frame, through the model's `ArmMount` (the arm
+base pose in the world; identity when none is given); `fk_base` gives the Kinova convention (the pose in the
+arm base frame). Joint vectors are the 7 arm angles in radians (the fingers are locked out of the arm model).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.robot import description as gen3
+from shared.robot.mount import ArmMount
 
 
 @dataclass
@@ -33,7 +35,8 @@ class Gen3Kinematics:
     """FK/IK of the 7 arm joints. `tcp` is the frame IK targets: 'tool_frame' (between the fingertips) or
     'end_effector_link' (the tool flange)."""
 
-    def __init__(self, urdf_path=None, tcp: str = gen3.TCP_LINK, base_to_world: np.ndarray | None = None):
+    def __init__(self, urdf_path=None, tcp: str = gen3.TCP_LINK, base_to_world: np.ndarray | None = None,
+                 mount: ArmMount | None = None):
         import pinocchio as pin
 
         full = pin.buildModelFromUrdf(str(urdf_path or gen3.URDF_PATH))
@@ -49,26 +52,31 @@ class Gen3Kinematics:
         self.lower = np.array(self.model.lowerPositionLimit)
         self.upper = np.array(self.model.upperPositionLimit)
         self.velocity_limits = np.array(gen3.VELOCITY_LIMITS_RAD_S)
-        self.base_to_world = np.eye(4) if base_to_world is None else np.asarray(base_to_world, float)
-        self._world_to_base = np.linalg.inv(self.base_to_world)
+        if mount is None:
+            mount = ArmMount((0, 0, 0), (0, 0, 0)) if base_to_world is None else ArmMount.from_matrix(base_to_world)
+        self.mount = mount
+        self.base_to_world = mount.base_to_world
 
     # -- forward --------------------------------------------------------------------------------------------
     def fk(self, q, frame: str | None = None) -> np.ndarray:
-        """(4, 4) pose of `frame` (default the TCP) in the world (base_to_world applied)."""
+        """(4, 4) pose of `frame` (default the TCP) in the world."""
+        return self.mount.to_world(self.fk_base(q, frame))
+
+    def fk_base(self, q, frame: str | None = None) -> np.ndarray:
+        """(4, 4) pose of `frame` (default the TCP) in the arm base frame, as the Kortex API reports it."""
         import pinocchio as pin
 
         q = np.asarray(q, dtype=float)
         pin.forwardKinematics(self.model, self.data, q)
         fid = self.frame_id if frame is None else self.model.getFrameId(frame)
-        pose = pin.updateFramePlacement(self.model, self.data, fid)
-        return self.base_to_world @ pose.homogeneous
+        return np.array(pin.updateFramePlacement(self.model, self.data, fid).homogeneous)
 
     def all_frames(self, q) -> dict[str, np.ndarray]:
         """World poses of every link frame (for collision and workspace checks)."""
         import pinocchio as pin
 
         pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
-        return {f.name: self.base_to_world @ self.data.oMf[i].homogeneous
+        return {f.name: self.mount.to_world(self.data.oMf[i].homogeneous)
                 for i, f in enumerate(self.model.frames) if f.type == pin.FrameType.BODY}
 
     def jacobian(self, q) -> np.ndarray:

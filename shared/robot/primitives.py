@@ -9,9 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.robot.description import GRIPPER_STROKE_M
 from shared.robot.trajectory import JointTrajectory, PlanningError, cartesian_line, joint_move
 
-OPEN_M = 0.085
+OPEN_M = GRIPPER_STROKE_M
 CLOSED_M = 0.0
 
 

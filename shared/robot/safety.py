@@ -1,21 +1,36 @@
-"""The safety layer every arm command passes through, before any motion.
+"""The safety layer every target passes through before it reaches the joints.
 
-Refused, with a SafetyError naming the reason and nothing sent to the arm: non-finite values, joint targets
-outside the position limits, steps faster than the velocity limits, and configurations whose tool or any link
-leaves the workspace box or goes below the table plane. A watchdog stops the arm when commands stop arriving;
-an e-stop holds position until it is cleared.
+Refused, with a SafetyError naming the reason and nothing sent to the arm: non-finite values, configurations
+outside the joint position limits, configurations whose TCP, fingertips or any link leave the workspace box or
+go below the table plane, and trajectories that do not start at the measured configuration or whose samples,
+the straight lines between them, per-tick velocities or accelerations break the limits.
+
+Measured state is checked too (`StateMonitor`): a reading that jumps further than the velocity limits allow
+since the previous one, or strays from what was commanded, is a fault; the controller latches the e-stop.
+The e-stop (`EStop`) is latched and thread-safe; engaging and clearing record their source.
+All positions here are in the world frame (table top z = 0); joint vectors are 7 angles in radians.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from shared.robot import description as gen3
+
 
 class SafetyError(ValueError):
     """A command the safety layer refused; nothing was sent."""
+
+
+class StateFault(SafetyError):
+    """Measured state that cannot be true (a jump beyond the velocity limits, far from the command)."""
+
+
+TOOL_FRAMES = ("tool_frame", "end_effector_link", "left_finger_link", "right_finger_link")
 
 
 @dataclass
@@ -24,17 +39,45 @@ class SafetyLimits:
     workspace_max_m: tuple = (0.7, 0.75, 1.3)
     table_z_m: float = 0.0
     table_clearance_m: float = 0.005  # the TCP and fingers stay this far above the table top
-    base_xy_m: tuple = (-0.55, 0.0)  # links near the base may sit on the table
-    base_keepout_radius_m: float = 0.12
+    base_keepout_radius_m: float = 0.12  # links this close to the base axis may sit on the table
     velocity_scale: float = 1.0  # fraction of the joint velocity limits allowed
-    watchdog_timeout_s: float = 0.25
+    acceleration_rad_s2: float = 2.8  # per-joint acceleration limit of any trajectory (≥ 2× the velocity limits)
+    watchdog_timeout_s: float = 0.25  # the control loop may not stall longer than this during a motion
     position_tolerance_rad: float = 0.05  # a trajectory must start this close to the measured position
+    interpolation_step_rad: float = 0.02  # between trajectory samples, configurations are checked this densely
+    # Measured-state plausibility (see StateMonitor).
+    state_velocity_margin: float = 1.3  # a reading may move at most this × the velocity limits since the last
+    state_slack_rad: float = 0.01  # plus this much (sensor noise, timing jitter)
+    max_tracking_error_rad: float = 0.35  # measured vs commanded (the arm lags ~0.25 s at full speed)
+
+    def validate(self) -> None:
+        lo, hi = np.asarray(self.workspace_min_m, float), np.asarray(self.workspace_max_m, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not (hi > lo).all():
+            raise ValueError(f"workspace box must be min < max on x, y, z, got {self.workspace_min_m} … "
+                             f"{self.workspace_max_m}")
+        for name in ("velocity_scale",):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
+        for name in ("acceleration_rad_s2", "watchdog_timeout_s", "position_tolerance_rad",
+                     "interpolation_step_rad", "state_velocity_margin", "max_tracking_error_rad"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value}")
+        if self.table_clearance_m < 0 or self.state_slack_rad < 0:
+            raise ValueError("table_clearance_m and state_slack_rad must be ≥ 0")
 
 
 class SafetyMonitor:
+    """Configuration, pose and trajectory checks against `kin` (Gen3Kinematics, world frame) and the limits."""
+
     def __init__(self, kin, limits: SafetyLimits | None = None):
         self.kin = kin
         self.limits = limits or SafetyLimits()
+        self.limits.validate()
+
+    @property
+    def velocity_limits(self) -> np.ndarray:
+        return self.kin.velocity_limits * self.limits.velocity_scale
 
     def _finite(self, name, arr):
         arr = np.asarray(arr, dtype=float)
@@ -54,30 +97,32 @@ class SafetyMonitor:
         lo = np.asarray(self.limits.workspace_min_m)
         hi = np.asarray(self.limits.workspace_max_m)
         frames = self.kin.all_frames(q)
-        base = np.asarray(self.limits.base_xy_m)
+        base = self.kin.mount.xyz_m[:2]
         for name, pose in frames.items():
             p = pose[:3, 3]
             if np.any(p < lo) or np.any(p > hi):
                 raise SafetyError(f"{name} would leave the workspace box at {np.round(p, 3).tolist()}")
-            near_base = np.linalg.norm(p[:2] - base) < self.limits.base_keepout_radius_m
-            tool = name in ("tool_frame", "end_effector_link", "left_finger_link", "right_finger_link")
-            floor = self.limits.table_z_m + (self.limits.table_clearance_m if tool else 0.0)
+            near_base = np.hypot(p[0] - base[0], p[1] - base[1]) < self.limits.base_keepout_radius_m
+            floor = self.limits.table_z_m + (self.limits.table_clearance_m if name in TOOL_FRAMES else 0.0)
             if p[2] < floor and not near_base:
                 raise SafetyError(f"{name} would go below the table plane (z = {p[2]:.3f} m)")
         # Link frames sit at the finger roots; the fingertips reach past the TCP along its z axis.
-        tcp = frames.get("tool_frame")
+        tcp = frames.get(gen3.TCP_LINK)
         if tcp is not None:
-            from shared.robot.description import FINGER_LENGTH_M, GRIPPER_BASE_LENGTH_M, TCP_OFFSET_M
-
-            reach = GRIPPER_BASE_LENGTH_M + FINGER_LENGTH_M - TCP_OFFSET_M
+            reach = gen3.GRIPPER_BASE_LENGTH_M + gen3.FINGER_LENGTH_M - gen3.TCP_OFFSET_M
             tip = tcp[:3, 3] + tcp[:3, 2] * reach
             if tip[2] < self.limits.table_z_m - 1e-6:
                 raise SafetyError(f"the fingertips would go below the table plane (z = {tip[2]:.3f} m)")
 
-    def check_pose(self, pose) -> None:
-        pose = self._finite("pose", pose)
+    def check_pose(self, pose_world) -> None:
+        """A TCP target (4, 4) in the world frame: finite, rigid, above the table, inside the workspace."""
+        pose = self._finite("pose", pose_world)
         if pose.shape != (4, 4):
             raise SafetyError("pose must be 4×4")
+        rot = pose[:3, :3]
+        if not np.allclose(pose[3], [0, 0, 0, 1]) or not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(rot) < 0:
+            raise SafetyError("pose is not a rigid transform")
         p = pose[:3, 3]
         if p[2] < self.limits.table_z_m + self.limits.table_clearance_m:
             raise SafetyError(f"target z = {p[2]:.3f} m is below the table plane")
@@ -85,34 +130,91 @@ class SafetyMonitor:
         if np.any(p < lo) or np.any(p > hi):
             raise SafetyError(f"target {np.round(p, 3).tolist()} outside the workspace box")
 
-    def check_step(self, q_from, q_to, dt_s: float) -> None:
-        """Velocity limit between two consecutive targets dt_s apart."""
-        q_from = self._finite("current position", q_from)
-        q_to = self._finite("joint target", q_to)
-        if dt_s <= 0:
-            raise SafetyError("time step must be positive")
-        vel = np.abs(q_to - q_from) / dt_s
-        vmax = self.kin.velocity_limits * self.limits.velocity_scale
-        bad = np.nonzero(vel > vmax * (1 + 1e-6))[0]
-        if len(bad):
-            i = int(bad[0])
-            raise SafetyError(f"joint {i + 1} would move at {vel[i]:.2f} rad/s, limit {vmax[i]:.2f}")
+    def check_segment(self, q_from, q_to) -> None:
+        """Every configuration on the straight joint-space line between two checked samples."""
+        step = float(np.abs(q_to - q_from).max())
+        n = int(np.ceil(step / self.limits.interpolation_step_rad))
+        for k in range(1, n):
+            self.check_configuration(q_from + (q_to - q_from) * (k / n))
 
     def check_trajectory(self, traj, q_current) -> None:
-        """Every sample and every step of a trajectory, before the first is sent."""
+        """The whole trajectory before its first target is sent: it starts at the measured configuration,
+        every sample and the straight line between consecutive samples is a safe configuration, and the
+        per-tick velocity and acceleration (from rest to rest) stay within the limits."""
         q_current = self._finite("current position", q_current)
-        if len(traj.q_rad) == 0:
-            raise SafetyError("empty trajectory")
-        if np.abs(traj.q_rad[0] - q_current).max() > self.limits.position_tolerance_rad:
-            raise SafetyError("trajectory does not start at the measured joint position")
-        self._finite("trajectory", traj.q_rad)
-        dts = np.diff(traj.times_s)
+        q = self._finite("trajectory", traj.q_rad)
+        times = self._finite("trajectory times", traj.times_s)
+        if len(q) == 0 or q.ndim != 2 or q.shape[1] != 7 or times.shape != (len(q),):
+            raise SafetyError(f"trajectory must be (T, 7) samples with T times, got {q.shape}, {times.shape}")
+        if np.abs(q[0] - q_current).max() > self.limits.position_tolerance_rad:
+            raise SafetyError(f"trajectory starts {np.abs(q[0] - q_current).max():.3f} rad from the measured "
+                              f"joint position (tolerance {self.limits.position_tolerance_rad})")
+        dts = np.diff(times)
         if len(dts) and (dts <= 0).any():
             raise SafetyError("trajectory times must increase")
-        for k in range(len(traj.q_rad)):
-            self.check_configuration(traj.q_rad[k])
+        for k in range(len(q)):
+            self.check_configuration(q[k])
             if k:
-                self.check_step(traj.q_rad[k - 1], traj.q_rad[k], float(dts[k - 1]))
+                self.check_segment(q[k - 1], q[k])
+        if len(q) < 2:
+            return
+        vel = np.diff(q, axis=0) / dts[:, None]
+        vmax = self.velocity_limits
+        over = np.argwhere(np.abs(vel) > vmax * (1 + 1e-6))
+        if len(over):
+            k, i = (int(v) for v in over[0])
+            raise SafetyError(f"joint {i + 1} would move at {abs(vel[k, i]):.2f} rad/s at tick {k + 1}, "
+                              f"limit {vmax[i]:.2f}")
+        # The arm is at rest before the first sample and holds the last one.
+        padded = np.vstack([np.zeros((1, 7)), vel, np.zeros((1, 7))])
+        tick = np.concatenate([dts[:1], (dts[:-1] + dts[1:]) / 2, dts[-1:]])
+        acc = np.diff(padded, axis=0) / tick[:, None]
+        amax = self.limits.acceleration_rad_s2 * 1.05  # sampling a smooth profile overshoots it slightly
+        over = np.argwhere(np.abs(acc) > amax)
+        if len(over):
+            k, i = (int(v) for v in over[0])
+            raise SafetyError(f"joint {i + 1} would accelerate at {abs(acc[k, i]):.2f} rad/s² at tick {k}, "
+                              f"limit {self.limits.acceleration_rad_s2:.2f}")
+
+
+class StateMonitor:
+    """Believes a measured configuration only if the arm could have got there.
+
+    A reading (q (7,) rad at t_s, a monotonic time of the measurement) is a fault when it is not finite,
+    when any joint moved further since the previous reading than `state_velocity_margin` × its velocity
+    limit allows (+ `state_slack_rad`), or when it is more than `max_tracking_error_rad` from the target
+    the arm was last commanded to track. The first reading (and the one after `reset`) is the reference.
+    """
+
+    def __init__(self, velocity_limits, limits: SafetyLimits):
+        self.vmax = np.asarray(velocity_limits, dtype=float)
+        self.limits = limits
+        self._q: np.ndarray | None = None
+        self._t: float | None = None
+
+    def reset(self) -> None:
+        self._q = self._t = None
+
+    def check(self, q_rad, t_s: float, q_commanded=None) -> None:
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (7,) or not np.isfinite(q).all():
+            raise StateFault(f"measured joint positions are not 7 finite values: {q.tolist()}")
+        if self._q is not None and t_s != self._t:
+            dt = max(float(t_s) - self._t, 0.0)
+            allowed = self.vmax * self.limits.state_velocity_margin * dt + self.limits.state_slack_rad
+            jump = np.abs(q - self._q)
+            bad = np.nonzero(jump > allowed)[0]
+            if len(bad):
+                i = int(bad[0])
+                raise StateFault(f"measured joint {i + 1} jumped {jump[i]:.3f} rad in {dt * 1000:.0f} ms "
+                                 f"(the velocity limits allow {allowed[i]:.3f})")
+        if q_commanded is not None:
+            err = np.abs(q - np.asarray(q_commanded, dtype=float))
+            i = int(np.argmax(err))
+            if err[i] > self.limits.max_tracking_error_rad:
+                raise StateFault(f"measured joint {i + 1} is {err[i]:.3f} rad from its commanded target "
+                                 f"(tolerance {self.limits.max_tracking_error_rad})")
+        self._q, self._t = q.copy(), float(t_s)
 
 
 class Watchdog:
@@ -137,21 +239,44 @@ class Watchdog:
         return self._last is not None and self._clock() - self._last > self.timeout_s
 
 
+@dataclass
+class EStopEvent:
+    engaged: bool
+    source: str
+    reason: str
+    stamp_ns: int
+
+
 class EStop:
-    """Latched emergency stop: once engaged, every motion command is refused until `clear`."""
+    """Latched emergency stop, safe to engage from any thread: once engaged, every motion is refused until
+    `clear`. Every engage and clear is recorded with its source and passed to the listeners."""
 
     def __init__(self):
+        self._lock = threading.Lock()
         self.engaged = False
         self.reason = ""
+        self.source = ""
+        self.listeners: list = []
 
-    def engage(self, reason: str = "e-stop") -> None:
-        self.engaged = True
-        self.reason = reason
+    def engage(self, reason: str = "e-stop", source: str = "local") -> bool:
+        """Latch; returns True if it was not engaged before."""
+        with self._lock:
+            first = not self.engaged
+            self.engaged, self.reason, self.source = True, reason, source
+        self._notify(EStopEvent(True, source, reason, time.time_ns()))
+        return first
 
-    def clear(self) -> None:
-        self.engaged = False
-        self.reason = ""
+    def clear(self, source: str = "local") -> None:
+        with self._lock:
+            was, self.engaged, self.reason = self.reason, False, ""
+            self.source = source
+        self._notify(EStopEvent(False, source, f"cleared (was: {was or 'not engaged'})", time.time_ns()))
+
+    def _notify(self, event: EStopEvent) -> None:
+        for fn in list(self.listeners):
+            fn(event)
 
     def check(self) -> None:
         if self.engaged:
-            raise SafetyError(f"e-stop engaged ({self.reason}); clear it first")
+            raise SafetyError(f"e-stop engaged ({self.reason}, by {self.source}); the operator clears it "
+                              f"on the robot host")
