@@ -280,3 +280,45 @@ def test_estop_holds_until_cleared_and_clearing_never_moves(arm_world):
     assert np.abs(after.q_rad - before.q_rad).max() < 1e-3
     assert [(e.engaged, e.source) for e in events] == [(True, "test"), (False, "operator")]
     assert ctl.move_joints(q1).completed
+
+
+class _FrozenAfter(SimWorldArm):
+    """The arm's state stops updating after `n` reads (a dead feedback link), while the arm still moves."""
+
+    def __init__(self, world, n):
+        super().__init__(world)
+        self.n, self.reads, self.frozen = n, 0, None
+
+    def read(self):
+        self.reads += 1
+        if self.reads <= self.n:
+            return super().read()
+        if self.frozen is None:
+            self.frozen = super().read()
+        return self.frozen
+
+
+def test_a_motion_stops_when_the_measured_state_stops_updating(arm_world):
+    world, _, kin = arm_world
+    now = [0.0]
+    ctl = ArmController(_FrozenAfter(world, 30), kin, clock=lambda: now[0])
+    q1 = world.arm_state().q_rad.copy()
+    q1[0] += 1.0
+
+    def tick():
+        now[0] += 0.01
+        return None
+
+    rep = ctl.move_joints(q1, speed_scale=0.5, interrupt=tick)
+    assert not rep.completed and "no new arm state" in rep.reason
+    assert 70 < rep.ticks < 90  # 0.5 s after the last fresh reading
+
+
+def test_a_goal_many_turns_away_is_refused(arm_world):
+    world, _, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    far = world.arm_state().q_rad.copy()
+    far[0] += 95.0  # within joint 1's ±100 rad, but ~70 s of spinning
+    _refuse(ctl, world, lambda: ctl.move_joints(far))
+    with pytest.raises(SafetyError, match="lasts"):
+        ctl.move_joints(far)

@@ -54,6 +54,8 @@ class ArmController:
         self.fault = ""
         self._held_for_estop = False
         self.moving = False
+        self._state_t: float | None = None  # the backend time of the newest reading
+        self._state_fresh_at = self.clock()  # when (controller clock) a new reading last arrived
 
     # -- measured state -------------------------------------------------------------------------------------
     def measure(self) -> MeasuredState:
@@ -61,6 +63,8 @@ class ArmController:
         marks the state untrusted until the operator clears the e-stop."""
         with self._lock:
             s = self.backend.read()
+            if s.t_s != self._state_t:
+                self._state_t, self._state_fresh_at = s.t_s, self.clock()
             try:
                 self.state_monitor.check(s.q_rad, s.t_s, self._last_target)
                 if self.trusted:
@@ -130,6 +134,8 @@ class ArmController:
                 if self.watchdog.expired():
                     reason = f"watchdog: control loop stalled for more than {self.watchdog.timeout_s:.2f} s"
                 state = self.measure()
+                if self.clock() - self._state_fresh_at > self.limits.state_timeout_s:
+                    reason = f"no new arm state for more than {self.limits.state_timeout_s:.2f} s"
                 if on_tick is not None:
                     on_tick(state)
                 if self.estop.engaged:

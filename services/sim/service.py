@@ -31,6 +31,7 @@ class SimServiceConfig:
     seed: int = 0
     goal_style: str = "same"
     camera_rate_hz: float = 1.0  # 0: no cameras (an arm-only simulation)
+    max_target_age_s: float = 0.2  # older joint targets are dropped, like a real arm's command timeout
     state_rate_hz: float = 50.0
     depth_noise_std_m: float = 0.0
     depth_hole_fraction: float = 0.0
@@ -55,8 +56,12 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
     own_bus = bus is None
     bus = bus or Bus(cfg.bus, cfg.rig, "sim")
     lock = threading.Lock()
+    stale = [0]
 
     def on_target(key, cmd: ArmCommand):
+        if (time.time_ns() - cmd.stamp_ns) * 1e-9 > cfg.max_target_age_s:
+            stale[0] += 1  # summarised from the loop: a flood of stale targets must not become one of reports
+            return
         with lock:
             try:
                 if cmd.kind == "joint_position":
@@ -77,7 +82,7 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
                                          labels=labels, image=goal.image, intrinsics=goal.approx_intrinsics,
                                          world_to_camera=goal.approx_world_to_camera))
     sent, state_seq = 0, 0
-    next_frame = time.monotonic()
+    next_frame = next_stale_report = time.monotonic()
     period = world.cfg.control_period_s
     try:
         while not stop.is_set():
@@ -93,6 +98,11 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
             if len(refusals) > 4:
                 bus.report_error(keys.joint_target(cfg.rig, cfg.arm_id),
                                  f"arm firmware: {len(refusals) - 4} more targets refused")
+            if stale[0] and t0 >= next_stale_report:
+                n, stale[0] = stale[0], 0
+                next_stale_report = t0 + 1.0
+                bus.report_error(keys.joint_target(cfg.rig, cfg.arm_id),
+                                 f"arm firmware: {n} joint targets older than {cfg.max_target_age_s} s dropped")
             state_seq += 1
             if state_seq % max(1, int(round(1 / (cfg.state_rate_hz * period)))) == 0:
                 bus.publish(keys.hardware_state(cfg.rig, cfg.arm_id),

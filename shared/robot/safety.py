@@ -43,6 +43,8 @@ class SafetyLimits:
     velocity_scale: float = 1.0  # fraction of the joint velocity limits allowed
     acceleration_rad_s2: float = 2.8  # per-joint acceleration limit of any trajectory (≥ 2× the velocity limits)
     watchdog_timeout_s: float = 0.25  # the control loop may not stall longer than this during a motion
+    state_timeout_s: float = 0.5  # a motion stops when the measured state has not changed for this long
+    max_motion_duration_s: float = 60.0  # longer trajectories are refused (a goal many turns away)
     position_tolerance_rad: float = 0.05  # a trajectory must start this close to the measured position
     interpolation_step_rad: float = 0.02  # between trajectory samples, configurations are checked this densely
     # Measured-state plausibility (see StateMonitor).
@@ -58,7 +60,8 @@ class SafetyLimits:
         for name in ("velocity_scale",):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
-        for name in ("acceleration_rad_s2", "watchdog_timeout_s", "position_tolerance_rad",
+        for name in ("acceleration_rad_s2", "watchdog_timeout_s", "state_timeout_s", "max_motion_duration_s",
+                     "position_tolerance_rad",
                      "interpolation_step_rad", "state_velocity_margin", "max_tracking_error_rad"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -152,6 +155,9 @@ class SafetyMonitor:
         dts = np.diff(times)
         if len(dts) and (dts <= 0).any():
             raise SafetyError("trajectory times must increase")
+        if times[-1] - times[0] > self.limits.max_motion_duration_s:
+            raise SafetyError(f"trajectory lasts {times[-1] - times[0]:.1f} s, more than the "
+                              f"{self.limits.max_motion_duration_s:.0f} s allowed for one motion")
         for k in range(len(q)):
             self.check_configuration(q[k])
             if k:
