@@ -327,3 +327,26 @@ def test_stale_future_and_flooded_commands_are_dropped_never_replayed(deployment
     moving_after = [m for m in dep.hardware_since(flood_end + 2.0) if np.abs(m.joint_velocities).max() > 0.02]
     assert not moving_after
     assert any("dropped" in m and "queue full" in m for m in dep.messages())
+
+
+def test_a_forged_sample_between_two_reads_is_still_caught():
+    from services.arm.service import BusSimArm
+
+    class FakeBus:
+        def subscribe(self, key, cb, expected=None):
+            self.cb = cb
+
+    bus = FakeBus()
+    q = np.array([0.0, 0.35, np.pi, -2.2, 0.0, -1.0, np.pi / 2])
+    real = _forged_state(q, 0)
+    threading.Timer(0.05, lambda: bus.cb("k", real)).start()
+    arm = BusSimArm(bus, RIG, "gen3", wait_s=5)
+    assert arm.read().fault == ""
+    time.sleep(0.01)
+    forged = _forged_state(q + 0.5, 1)
+    bus.cb("k", forged)  # the forger's sample...
+    time.sleep(0.01)
+    bus.cb("k", real)  # ...is already overwritten by a real one when the control loop reads
+    s = arm.read()
+    assert "jumped" in s.fault and np.allclose(s.q_rad, q)
+    assert arm.read().fault == ""  # reported once; the reference stayed the plausible sample

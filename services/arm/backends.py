@@ -19,6 +19,7 @@ class MeasuredState:
     dq_rad_s: np.ndarray
     gripper_opening_m: float
     t_s: float
+    fault: str = ""  # set by a backend that saw an implausible sample since the previous read
 
 
 class ArmBackend(abc.ABC):
@@ -44,6 +45,9 @@ class ArmBackend(abc.ABC):
 
     def advance(self, dt_s: float) -> None:
         time.sleep(dt_s)
+
+    def reset_state_checks(self) -> None:
+        """Forget the reference of any per-sample plausibility check (the operator re-armed the arm)."""
 
     def close(self) -> None:
         pass

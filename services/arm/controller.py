@@ -66,6 +66,8 @@ class ArmController:
             if s.t_s != self._state_t:
                 self._state_t, self._state_fresh_at = s.t_s, self.clock()
             try:
+                if s.fault:
+                    raise StateFault(s.fault)
                 self.state_monitor.check(s.q_rad, s.t_s, self._last_target)
                 if self.trusted:
                     self._last_good = s
@@ -230,6 +232,7 @@ class ArmController:
         with self._lock:
             self.estop.clear(source)
             self.state_monitor.reset()
+            self.backend.reset_state_checks()
             self.trusted, self.fault = True, ""
             self._held_for_estop = False
             self._last_target = None

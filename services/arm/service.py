@@ -30,7 +30,7 @@ from shared.robot.commands import CommandInbox
 from shared.robot.kinematics import Gen3Kinematics
 from shared.robot.mount import ArmMount
 from shared.robot.operator import OperatorServer, default_socket_path
-from shared.robot.safety import SafetyError, SafetyLimits
+from shared.robot.safety import SafetyError, SafetyLimits, StateFault, StateMonitor
 from shared.robot.trajectory import PlanningError
 
 log = logging.getLogger("d3f.arm")
@@ -72,12 +72,17 @@ class ArmServiceConfig:
 
 
 class BusSimArm(ArmBackend):
-    """The sim service's arm, over the bus: targets out on joint_target, state in from hardware_state."""
+    """The sim service's arm, over the bus: targets out on joint_target, state in from hardware_state.
 
-    def __init__(self, bus: Bus, rig: str, arm_id: str, wait_s: float = 10.0):
+    Every arriving sample (not only the ones the control loop happens to read) is checked against the one
+    before it, so a forger flooding the key cannot hide its jumps between reads."""
+
+    def __init__(self, bus: Bus, rig: str, arm_id: str, wait_s: float = 10.0, limits: SafetyLimits | None = None):
         self.bus, self.rig, self.arm_id = bus, rig, arm_id
         self._state: ArmState | None = None
         self._arrival_s = 0.0
+        self._monitor = StateMonitor(gen3.VELOCITY_LIMITS_RAD_S, limits or SafetyLimits())
+        self._fault = ""
         self._cond = threading.Condition()
         bus.subscribe(keys.hardware_state(rig, arm_id), self._on_state, expected=ArmState)
         with self._cond:
@@ -87,17 +92,27 @@ class BusSimArm(ArmBackend):
         self._seq = 0
 
     def _on_state(self, key, msg: ArmState):
+        now = time.monotonic()
         with self._cond:
+            try:
+                self._monitor.check(msg.joint_positions, now)
+            except StateFault as exc:
+                self._fault = self._fault or f"hardware state sample: {exc}"
             self._state = msg
-            self._arrival_s = time.monotonic()
+            self._arrival_s = now
             self._cond.notify_all()
+
+    def reset_state_checks(self) -> None:
+        with self._cond:
+            self._monitor.reset()
+            self._fault = ""
 
     def read(self) -> MeasuredState:
         """The latest hardware state; its time is when it arrived here (the sender's stamp is not trusted)."""
         with self._cond:
-            s, t = self._state, self._arrival_s
+            s, t, fault, self._fault = self._state, self._arrival_s, self._fault, ""
         opening = s.gripper_opening_m if s.gripper_known else float("nan")
-        return MeasuredState(np.array(s.joint_positions), np.array(s.joint_velocities), opening, t)
+        return MeasuredState(np.array(s.joint_positions), np.array(s.joint_velocities), opening, t, fault)
 
     def _send(self, **kw):
         self._seq += 1
@@ -115,7 +130,7 @@ def make_backend(spec: dict, bus: Bus, cfg: ArmServiceConfig) -> ArmBackend:
     spec = dict(spec)
     kind = spec.pop("type", None)
     if kind == "sim":
-        return BusSimArm(bus, cfg.rig, cfg.arm_id, **spec)
+        return BusSimArm(bus, cfg.rig, cfg.arm_id, limits=SafetyLimits(**cfg.limits), **spec)
     if kind in BACKENDS:
         return BACKENDS[kind](**spec)
     raise ValueError(f"arm backend type {kind!r} unknown; available: sim, {', '.join(BACKENDS)}")
