@@ -322,3 +322,64 @@ def test_a_goal_many_turns_away_is_refused(arm_world):
     _refuse(ctl, world, lambda: ctl.move_joints(far))
     with pytest.raises(SafetyError, match="lasts"):
         ctl.move_joints(far)
+
+
+class _FailsOnSend(SimWorldArm):
+    """A backend whose vendor call raises on the n-th joint target (a dropped link, a server exception)."""
+
+    def __init__(self, world, n):
+        super().__init__(world)
+        self.n, self.sent, self.holds = n, 0, []
+
+    def send_joint_target(self, q_rad):
+        self.sent += 1
+        if self.sent == self.n:
+            raise ConnectionError("link lost")
+        super().send_joint_target(q_rad)
+
+    def hold(self, q_rad):
+        self.holds.append(None if q_rad is None else np.array(q_rad))
+        super().hold(q_rad)
+
+
+class _RecordingBus:
+    def __init__(self):
+        self.published, self.errors = [], []
+
+    def subscribe(self, key, cb, expected=None):
+        self.callback = cb
+
+    def publish(self, key, msg):
+        self.published.append(msg)
+
+    def report_error(self, key, message):
+        self.errors.append(message)
+
+
+def test_a_backend_failure_mid_motion_stops_the_arm_and_the_service_goes_on(arm_world, tmp_path):
+    import time
+
+    from services.arm.service import ArmService, ArmServiceConfig
+    from shared.messages import ArmCommand
+
+    world, _, kin = arm_world
+    backend = _FailsOnSend(world, 30)
+    bus = _RecordingBus()
+    cfg = ArmServiceConfig(rig="r", speed_scale=1.0, operator_socket=str(tmp_path / "op" / "arm.sock"),
+                           base_xyz_m=list(world.mount.xyz_m))
+    service = ArmService(cfg, bus, backend=backend)
+    try:
+        q1 = world.arm_state().q_rad.copy()
+        q1[0] += 0.8
+        bus.callback("k", ArmCommand(rig="r", seq=1, stamp_ns=time.time_ns(), kind="joint_position",
+                                     joint_positions=q1))
+        service.step()
+        assert any("arm control failed: ConnectionError" in e for e in bus.errors), bus.errors
+        assert backend.holds and backend.holds[-1] is not None  # stopped at a checked configuration
+        world.step(1.0)
+        s = world.arm_state()
+        assert np.abs(s.dq_rad_s).max() < 0.05 and abs(s.q_rad[0] - q1[0]) > 0.3  # stopped midway
+        service.step()  # the loop goes on and still serves
+        assert bus.published[-1].TYPE == "arm_state" and bus.published[-1].mode == "ready"
+    finally:
+        service.close()

@@ -144,11 +144,11 @@ class ArmService:
     """The arm process: bus commands → age check → safety layer (controller) → backend; state and safety
     events out; the operator's socket for clearing the e-stop. `run` is its control loop."""
 
-    def __init__(self, cfg: ArmServiceConfig, bus: Bus):
+    def __init__(self, cfg: ArmServiceConfig, bus: Bus, backend: ArmBackend | None = None):
         self.cfg, self.bus = cfg, bus
         self.mount = ArmMount(cfg.base_xyz_m, cfg.base_rpy_rad)
         self.kin = Gen3Kinematics(mount=self.mount)
-        self.backend = make_backend(cfg.backend, bus, cfg)
+        self.backend = backend if backend is not None else make_backend(cfg.backend, bus, cfg)
         self.ctl = ArmController(self.backend, self.kin, SafetyLimits(**cfg.limits))
         self.inbox = CommandInbox(cfg.max_command_age_s, cfg.command_queue, cfg.future_tolerance_s)
         self.urgent = threading.Event()  # a stop or e-stop: interrupts the motion at its next tick
@@ -261,23 +261,28 @@ class ArmService:
                               f"{self.inbox.total.total} in all")
 
     def step(self) -> None:
-        """One control period: a pending stop, then at most one command, then the state."""
-        if self.urgent.is_set():
-            self.urgent.clear()
-            self.ctl.stop("stop commanded")
-        cmd = self.inbox.take(timeout_s=1.0 / self.cfg.rate_hz)
-        if cmd is not None:
+        """One control period: a pending stop, then at most one command, then the state. A failure of the
+        backend (an exception from the vendor API) stops the arm, is reported, and the loop goes on."""
+        try:
+            if self.urgent.is_set():
+                self.urgent.clear()
+                self.ctl.stop("stop commanded")
+            cmd = self.inbox.take(timeout_s=1.0 / self.cfg.rate_hz)
+            if cmd is not None:
+                try:
+                    self.ctl.estop.check()
+                    self.handle(cmd)
+                except (SafetyError, PlanningError, ValueError) as exc:
+                    self.bus.report_error(self.command_key, f"{cmd.kind} refused: {exc}")
+            self.publish_state(self.ctl.tick())
+        except Exception as exc:
+            log.exception("arm control step failed")
+            self.bus.report_error(self.command_key, f"arm control failed: {type(exc).__name__}: {exc}")
             try:
-                self.ctl.estop.check()
-                self.handle(cmd)
-            except (SafetyError, PlanningError, ValueError) as exc:
-                self.bus.report_error(self.command_key, f"{cmd.kind} refused: {exc}")
-            except Exception as exc:  # a backend failure: stop the arm, report, keep serving
-                log.exception("%s failed", cmd.kind)
-                self.bus.report_error(self.command_key, f"{cmd.kind} failed: {type(exc).__name__}: {exc}")
-                self.ctl.stop("command failed")
-        s = self.ctl.tick()
-        self.publish_state(s)
+                self.ctl.stop("control failure")
+            except Exception:
+                log.exception("stopping the arm after a failure failed too")
+            time.sleep(1.0 / self.cfg.rate_hz)  # a backend that fails at once must not spin the loop
         self._report_drops()
 
     def close(self) -> None:
