@@ -4,6 +4,10 @@ Layout: b"D3FM" | uint32 little-endian header length | msgpack header | array by
 The header holds the message type, schema version, header fields, scalar fields and, per array field,
 [dtype name, shape, offset into the array section, byte count]. Arrays are little-endian and never pickled;
 decoding returns read-only numpy views into the payload (no copy), after validating every field.
+
+Decoding is strict: the header may hold only the keys `encode` writes, and the array section must be exactly
+the present arrays back to back in the class's field order (no gaps, no overlaps, no trailing bytes), so
+that one payload has one reading and nothing can hide in it.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from shared.messages import (
 MAGIC = b"D3FM"
 _PREFIX = struct.Struct("<4sI")
 MAX_HEADER_BYTES = 1 << 20
+HEADER_KEYS = frozenset({"type", "schema", "rig", "seq", "stamp_ns", "f", "a"})
 
 _SCALAR_TYPES = {"str": (str,), "int": (int,), "float": (float, int), "bool": (bool,), "list": (list,)}
 
@@ -139,9 +144,13 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
         raise MessageError("header", f"not valid msgpack ({type(exc).__name__}: {exc})") from None
     if not isinstance(header, dict):
         raise MessageError("header", "must be a map")
+    for key in header:
+        if key not in HEADER_KEYS:
+            raise MessageError(str(key), f"unknown header key (known: {', '.join(sorted(HEADER_KEYS))})")
     if "schema" not in header:
         raise MessageError("schema", "missing schema version")
-    if header["schema"] != SCHEMA_VERSION:
+    # bool is an int in Python (True == 1): only a real integer is a version.
+    if type(header["schema"]) is not int or header["schema"] != SCHEMA_VERSION:
         raise MessageError("schema", f"unsupported schema version {header['schema']!r} (expected {SCHEMA_VERSION})")
     type_name = header.get("type")
     cls = MESSAGE_TYPES.get(type_name) if isinstance(type_name, str) else None
@@ -168,6 +177,7 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
         if name not in specs:
             raise MessageError(name, f"unknown array for {type_name}")
     body = view[body_start:]
+    expected_offset = 0  # where the next present array must start
     for name, spec in specs.items():
         entry = arrays.get(name, None)
         if entry is None:
@@ -181,16 +191,23 @@ def decode(payload: bytes | bytearray | memoryview) -> Message:
         dtype_name, shape, offset, nbytes = entry
         count = _check_array(name, spec, dtype_name, tuple(shape))
         dtype = np.dtype(dtype_name).newbyteorder("<")
-        if not isinstance(offset, int) or not isinstance(nbytes, int) or offset < 0:
+        if (type(offset) is not int or type(nbytes) is not int) or offset < 0:
             raise MessageError(name, "malformed offset or byte count")
         if nbytes != count * dtype.itemsize:
             raise MessageError(name, f"shape {tuple(shape)} of {dtype_name} needs {count * dtype.itemsize} bytes, "
                                      f"descriptor says {nbytes}")
         if offset + nbytes > len(body):
             raise MessageError(name, f"truncated: needs bytes {offset}..{offset + nbytes}, payload has {len(body)}")
+        if offset != expected_offset:
+            what = "overlaps the previous array" if offset < expected_offset else "leaves a gap before it"
+            raise MessageError(name, f"starts at byte {offset} of the array section, expected {expected_offset} "
+                                     f"({what})")
+        expected_offset += nbytes
         arr = np.frombuffer(body, dtype=dtype, count=count, offset=offset).reshape(shape)
         _check_finite(name, spec, arr)
         kwargs[name] = arr
+    if expected_offset != len(body):
+        raise MessageError("payload", f"{len(body) - expected_offset} trailing bytes after the last array")
     msg = cls(**kwargs)
     msg.validate()
     return msg

@@ -221,3 +221,59 @@ def test_cross_field_validation():
     assert err.value.field == "kind"
     with pytest.raises(MessageError):
         codec.encode(ArmCommand(kind="joint_position"))
+
+
+# -- strictness: one payload, one reading ---------------------------------------------------------------------
+def test_schema_must_be_an_integer_not_a_bool_or_float():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    for fake in (True, 1.0, "1"):
+        header["schema"] = fake
+        _expect(_repack(header, body), "schema")
+
+
+def test_unknown_header_key_is_named():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["priority"] = "urgent"
+    err = _expect(_repack(header, body), "priority")
+    assert "unknown header key" in str(err)
+
+
+def test_overlapping_arrays_rejected():
+    header, body = _header_and_body(codec.encode(sample_messages()[1]))  # black image, uint16 depth
+    # depth re-reads the start of color's zero bytes: a valid depth map, every descriptor in range.
+    header["a"]["depth"][2] = 0
+    _expect(_repack(header, body), "depth")
+
+
+def test_gap_between_arrays_rejected():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    start = header["a"]["intrinsics"][2]
+    smuggled = body[:start] + b"hidden!!" + body[start:]
+    header["a"]["intrinsics"][2] += 8
+    header["a"]["world_to_camera"][2] += 8
+    _expect(_repack(header, smuggled), "intrinsics")
+
+
+def test_arrays_out_of_field_order_rejected():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    k_off, k_len = header["a"]["intrinsics"][2:]
+    t_off, t_len = header["a"]["world_to_camera"][2:]
+    assert t_off == k_off + k_len and t_off + t_len == len(body)
+    swapped = body[:k_off] + body[t_off:] + body[k_off:t_off]  # world_to_camera bytes first, then intrinsics
+    header["a"]["world_to_camera"][2] = k_off
+    header["a"]["intrinsics"][2] = k_off + t_len
+    _expect(_repack(header, swapped), "intrinsics")
+
+
+def test_trailing_bytes_rejected():
+    payload = codec.encode(sample_messages()[0])
+    err = _expect(payload + b"\x00" * 16, "payload")
+    assert "16 trailing bytes" in str(err)
+    # A message without arrays has an empty array section: any byte after the header is trailing.
+    _expect(codec.encode(sample_messages()[-1]) + b"x", "payload")
+
+
+def test_offset_and_byte_count_must_be_integers():
+    header, body = _header_and_body(codec.encode(sample_messages()[0]))
+    header["a"]["color"][2] = False  # bool is an int in Python; as an offset it is malformed
+    _expect(_repack(header, body), "color")
