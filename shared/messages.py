@@ -103,12 +103,15 @@ class RgbdFrame(Message):
         return np.asarray(self.depth, dtype=np.float32)
 
     def validate(self) -> None:
+        _check_camera_id(self.camera_id)
+        _check_not_empty("color", self.color)
         if self.color.shape[:2] != self.depth.shape:
             raise MessageError("depth", f"shape {self.depth.shape} differs from color {self.color.shape[:2]}")
         if not (np.isfinite(self.depth_scale_m) and self.depth_scale_m > 0):
             raise MessageError("depth_scale_m", f"must be positive and finite, got {self.depth_scale_m}")
         if self.depth.dtype == np.float32 and (self.depth < 0).any():
             raise MessageError("depth", "negative depth values")
+        _check_pinhole("intrinsics", self.intrinsics, self.color.shape[:2])
         _check_rigid("world_to_camera", self.world_to_camera)
 
 
@@ -124,6 +127,8 @@ class FeatureMap(Message):
     feats: np.ndarray = array_field(ArraySpec(FEATURE_DTYPES, (None, None, None)), None)
 
     def validate(self) -> None:
+        _check_camera_id(self.camera_id)
+        _check_not_empty("feats", self.feats)
         if not (np.isfinite(self.scale) and self.scale > 0):
             raise MessageError("scale", f"must be positive, got {self.scale}")
 
@@ -132,8 +137,10 @@ class FeatureMap(Message):
 class InstanceMasks(Message):
     """Instance segmentation of one image.
 
-    Either `label_map` (H, W) int32 with 0 = background and k = instance k, or `probs` (M+1, H, W) float with
-    channel 0 = background; `labels`/`scores`/`instance_ids` describe instances 1..M.
+    Either `label_map` (H, W) with 0 = background and every other value one of `instance_ids`, or `probs`
+    (M+1, H, W) float with channel 0 = background and channel k the instance `instance_ids[k-1]`.
+    `labels`/`scores`/`instance_ids` describe the M instances, one entry each; ids are unique positive
+    integers chosen by the producer (stable over time when it tracks identities), not necessarily 1..M.
     """
 
     TYPE: ClassVar[str] = "instance_masks"
@@ -149,11 +156,29 @@ class InstanceMasks(Message):
     def validate(self) -> None:
         if (self.label_map is None) == (self.probs is None):
             raise MessageError("label_map", "exactly one of label_map and probs must be given")
+        _check_camera_id(self.camera_id)
         m = len(self.labels)
         if self.scores.shape != (m,) or self.instance_ids.shape != (m,):
             raise MessageError("scores", f"scores/instance_ids must have one entry per label ({m})")
-        if self.probs is not None and self.probs.shape[0] != m + 1:
-            raise MessageError("probs", f"expected {m + 1} channels (background + {m}), got {self.probs.shape[0]}")
+        ids = self.instance_ids
+        if m and int(ids.min()) <= 0:
+            raise MessageError("instance_ids", f"must be positive (0 is the background), got {ids.tolist()[:8]}")
+        if len(np.unique(ids)) != m:
+            raise MessageError("instance_ids", f"must be unique, got {ids.tolist()[:16]}")
+        if self.probs is not None:
+            _check_not_empty("probs", self.probs)
+            if self.probs.shape[0] != m + 1:
+                raise MessageError("probs", f"expected {m + 1} channels (background + {m}), "
+                                            f"got {self.probs.shape[0]}")
+        else:
+            _check_not_empty("label_map", self.label_map)
+            # A label no instance describes would be an instance without a name, and a consumer sizing a
+            # table by the largest label would let one pixel decide how much memory it takes.
+            unknown = ~np.isin(self.label_map, np.concatenate([np.zeros(1, ids.dtype), ids]))
+            if unknown.any():
+                bad = np.unique(self.label_map[unknown])
+                raise MessageError("label_map", f"labels without an instance: {bad.tolist()[:8]}"
+                                                f"{' …' if len(bad) > 8 else ''} (instance_ids {ids.tolist()[:16]})")
 
 
 @dataclass
@@ -202,6 +227,9 @@ class Goal(Message):
     world_to_camera: np.ndarray = array_field(ArraySpec(FLOATS, (4, 4)), None)
 
     def validate(self) -> None:
+        _check_camera_id(self.camera_id)
+        _check_not_empty("image", self.image)
+        _check_pinhole("intrinsics", self.intrinsics, self.image.shape[:2])
         _check_rigid("world_to_camera", self.world_to_camera)
 
 
@@ -282,6 +310,33 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
     for cls in (RgbdFrame, FeatureMap, InstanceMasks, KeypointSet, Track, Goal, Plan, ArmCommand, ArmState,
                 ErrorReport, Heartbeat)
 }
+
+
+def _check_camera_id(value: str) -> None:
+    if not value:
+        raise MessageError("camera_id", "must be a non-empty string")
+
+
+def _check_not_empty(name: str, arr: np.ndarray) -> None:
+    """Every axis of an image-like array must have at least one entry."""
+    if 0 in arr.shape:
+        raise MessageError(name, f"empty array of shape {tuple(arr.shape)}")
+
+
+def _check_pinhole(name: str, k: np.ndarray, image_hw: tuple[int, int]) -> None:
+    """A 3×3 pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] in pixels for an image of (H, W): positive
+    finite focal lengths, any skew s, principal point on the image (u ∈ [−0.5, W − 0.5], the same for v)."""
+    if not np.isfinite(k).all():
+        raise MessageError(name, "contains NaN or inf")
+    fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    if not (fx > 0 and fy > 0):
+        raise MessageError(name, f"focal lengths must be positive, got fx={fx}, fy={fy}")
+    if k[1, 0] != 0 or not np.array_equal(k[2], [0.0, 0.0, 1.0]):
+        raise MessageError(name, f"not a pinhole matrix: rows 2 and 3 must be [0, fy, cy] and [0, 0, 1], "
+                                 f"got {np.asarray(k[1:]).tolist()}")
+    h, w = image_hw
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        raise MessageError(name, f"principal point ({cx}, {cy}) lies outside the {w}×{h} image")
 
 
 def _check_rigid(name: str, mat: np.ndarray) -> None:

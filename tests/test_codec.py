@@ -1,3 +1,5 @@
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
@@ -13,15 +15,21 @@ def _pose():
     return t
 
 
+def _k(h, w, f=60.0):
+    """Pinhole intrinsics (3, 3) pixels with the principal point at the centre of an (h, w) image."""
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+
+
 def sample_messages():
     rng = np.random.default_rng(0)
-    k = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
     hdr = dict(rig="lab1", seq=7, stamp_ns=1_700_000_000_000_000_000)
     return [
         RgbdFrame(**hdr, camera_id="0", color=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
-                  depth=rng.uniform(0.3, 2, (48, 64)).astype(np.float32), intrinsics=k, world_to_camera=_pose()),
+                  depth=rng.uniform(0.3, 2, (48, 64)).astype(np.float32), intrinsics=_k(48, 64),
+                  world_to_camera=_pose()),
         RgbdFrame(**hdr, camera_id="1", color=np.zeros((4, 5, 3), np.uint8),
-                  depth=np.full((4, 5), 800, np.uint16), depth_scale_m=0.001, intrinsics=k, world_to_camera=_pose()),
+                  depth=np.full((4, 5), 800, np.uint16), depth_scale_m=0.001, intrinsics=_k(4, 5),
+                  world_to_camera=_pose()),
         FeatureMap(**hdr, camera_id="0", frame_seq=7, backend="classical", scale=10.0,
                    feats=rng.standard_normal((5, 6, 32)).astype(np.float16)),
         InstanceMasks(**hdr, camera_id="0", backend="geometry", labels=["mug", "fork"],
@@ -35,7 +43,8 @@ def sample_messages():
         KeypointSet(**hdr, points=np.zeros((0, 3), np.float32), instance=np.zeros(0, np.int32)),
         Track(**hdr, source_seq=3, loss=0.25, points=np.zeros((4, 3)), instance=np.zeros(4, np.int32),
               transforms=np.stack([np.eye(4)] * 2)),
-        Goal(**hdr, labels=["mug"], image=np.zeros((6, 8, 3), np.uint8), intrinsics=k, world_to_camera=_pose()),
+        Goal(**hdr, labels=["mug"], image=np.zeros((6, 8, 3), np.uint8), intrinsics=_k(6, 8),
+             world_to_camera=_pose()),
         Plan(**hdr, action_type="push_xy_m", cost=1.5, actions=np.zeros((5, 4)),
              predicted_points=np.zeros((5, 10, 3))),
         ArmCommand(**hdr, kind="joint_position", joint_positions=np.zeros(7), max_velocity_scale=0.5),
@@ -277,3 +286,71 @@ def test_offset_and_byte_count_must_be_integers():
     header, body = _header_and_body(codec.encode(sample_messages()[0]))
     header["a"]["color"][2] = False  # bool is an int in Python; as an offset it is malformed
     _expect(_repack(header, body), "color")
+
+
+# -- semantic validation at decode -----------------------------------------------------------------------------
+def _unchecked_payload(msg, monkeypatch):
+    """Encode `msg` with its cross-field checks switched off, as a faulty or hostile producer would send it."""
+    with monkeypatch.context() as m:
+        m.setattr(type(msg), "validate", lambda self: None)
+        return codec.encode(msg)
+
+
+def _with_k(msg, **entries):
+    """A copy of msg whose intrinsics have these (row, col) entries replaced, e.g. k00=0."""
+    k = msg.intrinsics.copy()
+    for name, value in entries.items():
+        k[int(name[1]), int(name[2])] = value
+    return dataclasses.replace(msg, intrinsics=k)
+
+
+_RGBD, _FEATS, _MASKS, _PROBS, _GOAL = (sample_messages()[i] for i in (0, 2, 3, 4, 8))
+BAD_MESSAGES = {
+    "rgbd zero fx": (_with_k(_RGBD, k00=0.0), "intrinsics"),
+    "rgbd negative fy": (_with_k(_RGBD, k11=-60.0), "intrinsics"),
+    "rgbd cx right of the image": (_with_k(_RGBD, k02=64.0), "intrinsics"),
+    "rgbd cy above the image": (_with_k(_RGBD, k12=-0.6), "intrinsics"),
+    "rgbd last row not 0 0 1": (_with_k(_RGBD, k22=2.0), "intrinsics"),
+    "rgbd projective last row": (_with_k(_RGBD, k20=0.01), "intrinsics"),
+    "rgbd K10 not zero": (_with_k(_RGBD, k10=3.0), "intrinsics"),
+    "rgbd not rigid": (dataclasses.replace(_RGBD, world_to_camera=np.diag([1.0, 1.0, 2.0, 1.0])), "world_to_camera"),
+    "rgbd empty image": (dataclasses.replace(_RGBD, color=np.zeros((0, 64, 3), np.uint8),
+                                             depth=np.zeros((0, 64), np.float32)), "color"),
+    "rgbd empty camera id": (dataclasses.replace(_RGBD, camera_id=""), "camera_id"),
+    "features empty map": (dataclasses.replace(_FEATS, feats=np.zeros((5, 0, 32), np.float16)), "feats"),
+    "features no channels": (dataclasses.replace(_FEATS, feats=np.zeros((5, 6, 0), np.float16)), "feats"),
+    "features empty camera id": (dataclasses.replace(_FEATS, camera_id=""), "camera_id"),
+    "masks empty label map": (dataclasses.replace(_MASKS, label_map=np.zeros((0, 8), np.int32)), "label_map"),
+    "masks empty probs": (dataclasses.replace(_PROBS, probs=np.zeros((2, 6, 0), np.float32)), "probs"),
+    "masks empty camera id": (dataclasses.replace(_MASKS, camera_id=""), "camera_id"),
+    "masks label without instance": (dataclasses.replace(_MASKS, label_map=np.full((6, 8), 3000, np.int32)),
+                                     "label_map"),
+    "masks duplicate ids": (dataclasses.replace(_MASKS, instance_ids=np.array([4, 4], np.int32)), "instance_ids"),
+    "masks zero id": (dataclasses.replace(_MASKS, instance_ids=np.array([0, 2], np.int32)), "instance_ids"),
+    "masks negative id": (dataclasses.replace(_PROBS, instance_ids=np.array([-1], np.int32)), "instance_ids"),
+    "goal zero fy": (_with_k(_GOAL, k11=0.0), "intrinsics"),
+    "goal cx outside its image": (_with_k(_GOAL, k02=8.0), "intrinsics"),
+    "goal empty image": (dataclasses.replace(_GOAL, image=np.zeros((6, 0, 3), np.uint8)), "image"),
+    "goal empty camera id": (dataclasses.replace(_GOAL, camera_id=""), "camera_id"),
+    "goal not rigid": (dataclasses.replace(_GOAL, world_to_camera=np.eye(4) * 2), "world_to_camera"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_MESSAGES))
+def test_semantic_checks_at_decode_name_the_field(case, monkeypatch):
+    msg, field_name = BAD_MESSAGES[case]
+    err = _expect(_unchecked_payload(msg, monkeypatch), field_name)
+    with pytest.raises(MessageError):  # and the producer side refuses to send it in the first place
+        codec.encode(msg)
+    assert err.reason
+
+
+def test_valid_variants_still_decode():
+    skewed = _with_k(_RGBD, k01=0.5)  # skew is allowed: still a pinhole
+    edge = _with_k(_GOAL, k02=-0.5, k12=5.5)  # principal point on the outer edge of the first/last pixel
+    sparse = dataclasses.replace(_MASKS, label_map=np.where(_MASKS.label_map == 2, 17, _MASKS.label_map * 5),
+                                 instance_ids=np.array([5, 17], np.int32))
+    for msg in (skewed, edge, sparse):
+        out = codec.decode(codec.encode(msg))
+        assert _equal(out.intrinsics if hasattr(msg, "intrinsics") else out.label_map,
+                      msg.intrinsics if hasattr(msg, "intrinsics") else msg.label_map)
