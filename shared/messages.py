@@ -183,13 +183,16 @@ class InstanceMasks(Message):
 
 @dataclass
 class KeypointSet(Message):
-    """Keypoints in the world frame: points (N, 3) metres, instance (N,) instance index, optional feats (N, C)."""
+    """Keypoints in the world frame: points (N, 3) metres, instance (N,) instance index k = 1..M (its name
+    `labels[k-1]`), optional feats (N, C), and optionally `instance_ids` (M,): the producers' id of each
+    index (InstanceMasks.instance_ids), so identities survive the dense re-indexing."""
 
     TYPE: ClassVar[str] = "keypoint_set"
     labels: list = field(default_factory=list)
     points: np.ndarray = array_field(ArraySpec(FLOATS, (None, 3)), None)
     instance: np.ndarray = array_field(ArraySpec(("int32",), (None,)), None)
     feats: np.ndarray | None = array_field(ArraySpec(FEATURE_DTYPES, (None, None), optional=True))
+    instance_ids: np.ndarray | None = array_field(ArraySpec(("int32",), (None,), optional=True))
 
     def validate(self) -> None:
         n = self.points.shape[0]
@@ -197,6 +200,12 @@ class KeypointSet(Message):
             raise MessageError("instance", f"expected ({n},), got {self.instance.shape}")
         if self.feats is not None and self.feats.shape[0] != n:
             raise MessageError("feats", f"expected {n} rows, got {self.feats.shape[0]}")
+        if self.instance_ids is not None:
+            m = len(self.labels)
+            if self.instance_ids.shape != (m,):
+                raise MessageError("instance_ids", f"expected one id per label ({m}), got {self.instance_ids.shape}")
+            if n and (int(self.instance.min()) < 1 or int(self.instance.max()) > m):
+                raise MessageError("instance", f"indices must lie in 1..{m} (one per instance_ids entry)")
 
 
 @dataclass

@@ -121,8 +121,9 @@ def test_fusion_with_its_own_mask_and_feature_backends(tmp_path):
     cfg = FusionServiceConfig(per_instance=20, masks={"type": "geometry", "bounds": [[-0.5, 0.5], [-0.5, 0.5],
                                                                                     [-0.06, 0.3]]},
                               features={"type": "classical"})
-    res, labels = FrameSetFuser(cfg)(entry)
-    assert len(labels) == 3 and set(labels) == {"object"}
+    fused = FrameSetFuser(cfg)(entry)
+    res, labels = fused.keypoints, fused.labels
+    assert len(labels) == 3 and set(labels) == {"object"} and fused.instance_ids.tolist() == [1, 2, 3]
     assert np.bincount(res.instance).tolist() == [0, 20, 20, 20]
     assert res.feats.shape == (60, 33)
     assert np.abs(scene.sdf(res.points)).max() < 3e-3

@@ -19,7 +19,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.core.fusion import DescriptorField, View, labels_to_probs
-from shared.core.keypoints import extract_keypoints
+from shared.core.keypoints import KeypointResult, extract_keypoints
 from shared.messages import InstanceMasks, KeypointSet, RgbdFrame
 
 log = logging.getLogger("d3f.fusion")
@@ -38,6 +38,11 @@ class FusionServiceConfig:
     masks: object = "bus"
     # Keypoint descriptors: "color" (fused RGB) or a feature backend, e.g. {"type": "classical"}.
     features: object = "color"
+    # Distinct instances one frame set may hold (union over cameras). Per-view probability maps cost
+    # H·W·(max_instances + 1)·4 bytes each, so this, not what a message claims, bounds fusion memory.
+    max_instances: int = 64
+    # Depth beyond this range (metres along the optical axis) is treated as no depth.
+    max_depth_m: float = 3.0
     max_sets: int = 0  # 0 = run until stopped
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
@@ -47,32 +52,69 @@ class FusionServiceConfig:
             raise ValueError(f"bounds must be [x0, x1, y0, y1, z0, z1] with x0 < x1 etc., got {self.bounds}")
         if self.per_instance < 1:
             raise ValueError("per_instance must be at least 1")
+        if self.max_instances < 1:
+            raise ValueError(f"max_instances must be at least 1, got {self.max_instances}")
+        if not (np.isfinite(self.max_depth_m) and self.max_depth_m > 0):
+            raise ValueError(f"max_depth_m must be positive and finite, got {self.max_depth_m}")
 
 
-def _bus_masks(cfg: FusionServiceConfig, entry: dict, shapes: list) -> tuple[list[np.ndarray], dict]:
-    """Per-view probabilities (H, W, M+1) from InstanceMasks messages, over one shared id range."""
-    labels, num = {}, 0
-    for cam in cfg.cameras:
-        m: InstanceMasks = entry[(cam, "masks")]
-        if m.label_map is not None:
-            num = max(num, int(m.label_map.max(initial=0)))
-        else:
-            num = max(num, m.probs.shape[0] - 1)
+@dataclasses.dataclass
+class FusedSet:
+    """What one frame set gives: keypoints (instance k = 1..M), the name and producer id of each instance
+    index (labels (M,), instance_ids (M,) int32)."""
+
+    keypoints: KeypointResult
+    labels: list
+    instance_ids: np.ndarray
+
+
+def _dense_ids(cfg: FusionServiceConfig, msgs: list[InstanceMasks]) -> np.ndarray:
+    """The instance ids of a frame set, sorted (M,) int64: the union of every camera's `instance_ids`, so
+    index k = 1..M names the same instance in every view. More than `max_instances` is an error."""
+    ids = np.unique(np.concatenate([np.asarray(m.instance_ids, dtype=np.int64) for m in msgs]))
+    if len(ids) > cfg.max_instances:
+        raise ValueError(f"instance_ids: {len(ids)} distinct instances across cameras {cfg.cameras} exceed "
+                         f"max_instances={cfg.max_instances} (ids {ids[:8].tolist()}…)")
+    if len(ids) and ids[0] <= 0:
+        raise ValueError(f"instance_ids: must be positive, got {ids[:8].tolist()}")
+    return ids
+
+
+def _bus_masks(cfg: FusionServiceConfig, entry: dict, shapes: list) -> tuple[list[np.ndarray], list, np.ndarray]:
+    """Per-view probabilities (H, W, M+1) from InstanceMasks messages over the frame set's dense instance
+    indices; returns them, the labels (M,) and the producer ids (M,) of indices 1..M."""
+    msgs: list[InstanceMasks] = [entry[(cam, "masks")] for cam in cfg.cameras]
+    ids = _dense_ids(cfg, msgs)
+    table = np.concatenate([[0], ids])  # dense index → id; sorted, so searchsorted inverts it
+    names: dict[int, str] = {}
+    for m in msgs:
         for i, name in zip(m.instance_ids.tolist(), m.labels):
-            labels[int(i)] = name
+            names.setdefault(int(i), name)
     out = []
-    for cam, shape in zip(cfg.cameras, shapes):
-        m = entry[(cam, "masks")]
+    for cam, m, shape in zip(cfg.cameras, msgs, shapes):
         if m.label_map is not None:
             if m.label_map.shape != shape:
                 raise ValueError(f"camera {cam}: mask {m.label_map.shape} and depth {shape} differ")
-            out.append(labels_to_probs(m.label_map.astype(np.int64), num))
+            lm = np.asarray(m.label_map, dtype=np.int64)
+            dense = np.minimum(np.searchsorted(table, lm), len(table) - 1)
+            unknown = table[dense] != lm
+            if unknown.any():  # decode checks this too; fuse_frame_set may be handed unchecked messages
+                raise ValueError(f"camera {cam}: label_map holds labels without an instance: "
+                                 f"{np.unique(lm[unknown])[:8].tolist()}")
+            out.append(labels_to_probs(dense, len(ids)))
         else:
-            probs = np.moveaxis(np.asarray(m.probs, dtype=np.float32), 0, -1)
-            if probs.shape[-1] != num + 1:
-                raise ValueError(f"camera {cam}: {probs.shape[-1] - 1} instances, others have {num}")
+            if m.probs.shape[1:] != shape:
+                raise ValueError(f"camera {cam}: mask {m.probs.shape[1:]} and depth {shape} differ")
+            if m.probs.shape[0] != len(m.instance_ids) + 1:
+                raise ValueError(f"camera {cam}: {m.probs.shape[0] - 1} probability channels for "
+                                 f"{len(m.instance_ids)} instance_ids")
+            probs = np.zeros((*shape, len(ids) + 1), np.float32)
+            probs[..., 0] = m.probs[0]
+            probs[..., np.searchsorted(table, np.asarray(m.instance_ids, np.int64))] = \
+                np.moveaxis(np.asarray(m.probs[1:], dtype=np.float32), 0, -1)
             out.append(probs)
-    return out, labels
+    labels = [names.get(int(i), f"instance_{i}") for i in ids]
+    return out, labels, ids.astype(np.int32)
 
 
 class FrameSetFuser:
@@ -86,19 +128,36 @@ class FrameSetFuser:
         self.mask_backend = None if cfg.masks == "bus" else make_mask_backend(cfg.masks)
         self.feature_backend = None if cfg.features == "color" else make_feature_backend(cfg.features)
 
-    def __call__(self, entry: dict):
+    def __call__(self, entry: dict, warn=None) -> FusedSet:
+        """Fuse one complete frame set {(camera, part): message}. Raises ValueError naming what is wrong with
+        a set that cannot be fused; `warn(text)` hears about problems that still leave a usable set."""
         cfg = self.cfg
-        views = []
+        views, blind = [], []
         for cam in cfg.cameras:
             f: RgbdFrame = entry[(cam, "rgbd")]
-            views.append(View(f.depth_m(), f.intrinsics, f.world_to_camera, np.asarray(f.color), camera_id=cam))
+            depth = f.depth_m()
+            depth = np.where(depth <= cfg.max_depth_m, depth, np.float32(0))  # out of range = no depth
+            if not (depth > 0).any():
+                blind.append(cam)
+            views.append(View(depth, f.intrinsics, f.world_to_camera, np.asarray(f.color), camera_id=cam))
+        if blind:
+            what = (f"cameras {blind}: no depth in (0, {cfg.max_depth_m}] m (all zero or beyond max_depth_m)")
+            if len(blind) == len(cfg.cameras):
+                raise ValueError(what)
+            if warn is not None:
+                warn(f"{what}; fusing the other cameras")
         if self.mask_backend is None:
-            masks, labels = _bus_masks(cfg, entry, [v.depth_m.shape for v in views])
+            masks, labels, ids = _bus_masks(cfg, entry, [v.depth_m.shape for v in views])
         else:
             results = self.mask_backend.segment_views(views)
             num = results[0].num_instances if results else 0
+            if num > cfg.max_instances:
+                raise ValueError(f"masks: the mask backend found {num} instances, more than "
+                                 f"max_instances={cfg.max_instances}")
             masks = [labels_to_probs(r.label_map, num) for r in results]
-            labels = {i: name for i, name in enumerate(results[0].labels, start=1)} if results else {}
+            names = list(results[0].labels) if results else []
+            labels = [names[i] if i < len(names) else f"instance_{i + 1}" for i in range(num)]
+            ids = np.arange(1, num + 1, dtype=np.int32)
         field = DescriptorField(views, mu=cfg.mu, device=cfg.device)
         layer = "color"
         if self.feature_backend is not None:
@@ -106,11 +165,11 @@ class FrameSetFuser:
             layer = "feats"
         res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
                                 feature_layer=layer)
-        return res, [labels.get(i, f"instance_{i}") for i in range(1, masks[0].shape[-1])]
+        return FusedSet(res, labels, ids)
 
 
-def fuse_frame_set(cfg: FusionServiceConfig, entry: dict):
-    """Views (and masks) of every camera → KeypointResult and instance labels."""
+def fuse_frame_set(cfg: FusionServiceConfig, entry: dict) -> FusedSet:
+    """Views (and masks) of every camera → keypoints, instance labels and ids."""
     return FrameSetFuser(cfg)(entry)
 
 
@@ -137,17 +196,23 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
                 continue
             seq, entry = item
             t0 = time.perf_counter()
+            where = keys.all_rgbd(cfg.rig)
             try:
-                res, labels = fuser(entry)
-            except Exception as exc:  # bad data in one set must not stop the service
-                log.exception("frame set %d failed", seq)
-                bus.report_error(keys.all_rgbd(cfg.rig), f"frame set {seq}: {type(exc).__name__}: {exc}")
+                fused = fuser(entry, warn=lambda text: bus.report_error(where, f"frame set {seq}: {text}"))
+            except ValueError as exc:  # bad data in one set must not stop the service
+                bus.report_error(where, f"frame set {seq}: {exc}")
                 continue
+            except Exception as exc:
+                log.exception("frame set %d failed", seq)
+                bus.report_error(where, f"frame set {seq}: {type(exc).__name__}: {exc}")
+                continue
+            res = fused.keypoints
             stamp = entry[(cfg.cameras[0], "rgbd")].stamp_ns
             bus.publish(keys.keypoints(cfg.rig),
-                        KeypointSet(rig=cfg.rig, seq=seq, stamp_ns=stamp, labels=labels,
+                        KeypointSet(rig=cfg.rig, seq=seq, stamp_ns=stamp, labels=fused.labels,
                                     points=res.points.astype(np.float32), instance=res.instance.astype(np.int32),
-                                    feats=None if res.feats is None else res.feats.astype(np.float32)))
+                                    feats=None if res.feats is None else res.feats.astype(np.float32),
+                                    instance_ids=fused.instance_ids))
             done += 1
             log.info("frame set %d: %d keypoints in %.2f s", seq, len(res.points), time.perf_counter() - t0)
             if cfg.max_sets and done >= cfg.max_sets:

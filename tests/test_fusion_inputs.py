@@ -1,0 +1,190 @@
+"""The fusion service against bad and unusual inputs, over real Zenoh sessions on loopback: every rejected
+frame set is reported on the errors key, the service keeps going, and memory follows its configuration."""
+
+import itertools
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.fusion.service import FusionServiceConfig
+from services.fusion.service import run as run_fusion
+from shared import codec, keys
+from shared.bus import Bus
+from shared.config import BusConfig
+from shared.core.synth import SynthScene
+from shared.messages import ErrorReport, Heartbeat, InstanceMasks, KeypointSet, RgbdFrame
+from tests.conftest import free_port, wait_for
+
+RIG = "inputs"
+# The synthetic scene's instances 1, 2, 3 travel under these producer ids: sparse, and one far beyond the
+# instance count, as a tracker that never reuses ids would send them.
+IDS = {1: 5, 2: 17, 3: 3000}
+
+
+@pytest.fixture(scope="module")
+def service():
+    scene = SynthScene.random(seed=2, num_objects=3)
+    views, segs = scene.views()
+    port = free_port()
+    hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "test")
+    peer = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"])
+    got, errors, beats = [], [], []
+    hub.subscribe(keys.keypoints(RIG), lambda k, m: got.append(m), expected=KeypointSet)
+    hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m), expected=ErrorReport)
+    hub.subscribe(keys.heartbeat(RIG, "fusion"), lambda k, m: beats.append(m), expected=Heartbeat)
+    stop = threading.Event()
+    cfg = FusionServiceConfig(rig=RIG, per_instance=20, max_instances=3, max_depth_m=3.0, bus=peer)
+    thread = threading.Thread(target=run_fusion, args=(cfg, stop), daemon=True)
+    thread.start()
+    # Its subscriptions are declared before its heartbeats start, on the same link.
+    assert wait_for(lambda: beats, 15), "fusion service did not come up"
+    yield dict(hub=hub, got=got, errors=errors, scene=scene, views=views, segs=segs, seq=itertools.count(1),
+               thread=thread)
+    stop.set()
+    thread.join(10)
+    hub.close()
+    assert not thread.is_alive()
+
+
+def _frame(v, seq, depth=None):
+    return RgbdFrame(rig=RIG, seq=seq, stamp_ns=time.time_ns(), camera_id=v.camera_id, color=v.color,
+                     depth=v.depth_m if depth is None else depth, intrinsics=v.intrinsics,
+                     world_to_camera=v.world_to_camera)
+
+
+def _masks(v, seg, seq, ids=IDS):
+    table = np.zeros(int(seg.max()) + 1, np.int32)
+    for inst, pid in ids.items():
+        if inst < len(table):
+            table[inst] = pid
+    label_map = table[seg]
+    present = np.unique(label_map[label_map > 0]).astype(np.int32)
+    return InstanceMasks(rig=RIG, seq=seq, stamp_ns=time.time_ns(), camera_id=v.camera_id, frame_seq=seq,
+                         backend="test", labels=[f"object_{i}" for i in present], label_map=label_map,
+                         scores=np.ones(len(present), np.float32), instance_ids=present)
+
+
+def _publish_set(s, seq, masks=None, depth=None):
+    """One frame set; `masks`: camera id → InstanceMasks or raw payload bytes to send instead."""
+    hub = s["hub"]
+    for v, seg in zip(s["views"], s["segs"]):
+        hub.publish(keys.rgbd(RIG, v.camera_id), _frame(v, seq, None if depth is None else depth(v)))
+        m = (masks or {}).get(v.camera_id, _masks(v, seg, seq))
+        if isinstance(m, bytes):
+            hub.session.put(keys.masks(RIG, v.camera_id), m)
+        else:
+            hub.publish(keys.masks(RIG, v.camera_id), m)
+
+
+def _error_with(s, *words, timeout_s=10.0):
+    """The first fusion error report whose message holds every word, waiting up to timeout_s."""
+    def find():
+        return next((e for e in list(s["errors"])
+                     if e.source == "fusion" and all(w in e.message for w in words)), None)
+    wait_for(lambda: find() is not None, timeout_s)
+    return find()
+
+
+def test_label_without_an_instance_is_rejected_at_once_and_reported(service, monkeypatch):
+    s = service
+    seq = next(s["seq"])
+    v, seg = s["views"][0], s["segs"][0]
+    bad = _masks(v, seg, seq, ids={1: 5, 2: 17})  # instance 3 is not described...
+    bad.label_map = bad.label_map.copy()
+    bad.label_map[seg == 3] = 3000  # ...yet its pixels say 3000: one pixel once cost minutes and gigabytes
+    with monkeypatch.context() as m:  # a producer that skips the checks
+        m.setattr(InstanceMasks, "validate", lambda self: None)
+        payload = codec.encode(bad)
+    t0 = time.monotonic()
+    _publish_set(s, seq, masks={"0": payload})
+    err = _error_with(s, "label_map", "labels without an instance", "3000")
+    assert err is not None, [e.message for e in s["errors"]]
+    assert time.monotonic() - t0 < 5.0
+    assert err.key == keys.masks(RIG, "0")
+    assert s["thread"].is_alive()
+
+
+def test_more_instances_than_configured_is_reported(service):
+    s = service
+    seq = next(s["seq"])
+    v, seg = s["views"][0], s["segs"][0]
+    # Camera 0 names instance 3 differently: the union over cameras has 4 ids for max_instances = 3.
+    other = _masks(v, seg, seq, ids={1: 5, 2: 17, 3: 99})
+    _publish_set(s, seq, masks={"0": other})
+    err = _error_with(s, f"frame set {seq}", "instance_ids", "max_instances=3")
+    assert err is not None, [e.message for e in s["errors"]]
+    assert s["thread"].is_alive()
+
+
+def test_sparse_instance_ids_fuse_to_the_right_objects(service):
+    s = service
+    seq = next(s["seq"])
+    before = len(s["got"])
+    _publish_set(s, seq)
+    assert wait_for(lambda: any(k.seq == seq for k in s["got"][before:]), 30), [e.message for e in s["errors"]]
+    kp = next(k for k in s["got"] if k.seq == seq)
+    assert kp.instance_ids.tolist() == [5, 17, 3000]
+    assert kp.labels == ["object_5", "object_17", "object_3000"]
+    assert np.bincount(kp.instance, minlength=4).tolist() == [0, 20, 20, 20]
+    by_instance = {p.instance: p for p in s["scene"].primitives}
+    for k, pid in enumerate(kp.instance_ids.tolist(), start=1):
+        inst = next(i for i, p in IDS.items() if p == pid)
+        pts = kp.points[kp.instance == k]
+        assert np.abs(by_instance[inst].sdf(pts)).max() < 3e-3, pid  # on its own object's surface
+
+
+@pytest.mark.parametrize("depth, why", [(lambda v: np.zeros_like(v.depth_m), "all zero"),
+                                        (lambda v: np.full_like(v.depth_m, 4.0), "beyond max_depth_m")])
+def test_frame_set_without_usable_depth_is_reported(service, depth, why):
+    s = service
+    seq = next(s["seq"])
+    before = len(s["got"])
+    _publish_set(s, seq, depth=depth)
+    err = _error_with(s, f"frame set {seq}", "no depth", "'0', '1', '2', '3'")
+    assert err is not None, (why, [e.message for e in s["errors"]])
+    assert not any(k.seq == seq for k in s["got"][before:])  # no empty KeypointSet in its place
+
+
+def test_one_blind_camera_is_named_and_the_others_fused(service):
+    s = service
+    seq = next(s["seq"])
+    before = len(s["got"])
+    _publish_set(s, seq, depth=lambda v: np.zeros_like(v.depth_m) if v.camera_id == "2" else v.depth_m)
+    err = _error_with(s, f"frame set {seq}", "cameras ['2']", "no depth")
+    assert err is not None, [e.message for e in s["errors"]]
+    assert wait_for(lambda: any(k.seq == seq for k in s["got"][before:]), 30)
+
+
+def test_probability_masks_share_dense_indices_across_cameras():
+    """Channel k of each camera's probs is its instance_ids[k-1], in any order; the frame set's union of ids,
+    sorted, gives the indices every view shares."""
+    from services.fusion.service import _bus_masks
+
+    h, w = 3, 4
+    a = np.zeros((3, h, w), np.float32)
+    a[0], a[1], a[2] = 0.2, 0.5, 0.3  # background, id 17, id 5
+    b = np.zeros((2, h, w), np.float32)
+    b[0], b[1] = 0.4, 0.6  # background, id 5
+    entry = {("a", "masks"): InstanceMasks(camera_id="a", labels=["mug", "fork"], probs=a,
+                                           scores=np.ones(2, np.float32), instance_ids=np.array([17, 5], np.int32)),
+             ("b", "masks"): InstanceMasks(camera_id="b", labels=["fork"], probs=b,
+                                           scores=np.ones(1, np.float32), instance_ids=np.array([5], np.int32))}
+    cfg = FusionServiceConfig(cameras=["a", "b"], max_instances=2)
+    probs, labels, ids = _bus_masks(cfg, entry, [(h, w), (h, w)])
+    assert ids.tolist() == [5, 17] and labels == ["fork", "mug"]
+    np.testing.assert_allclose(probs[0][0, 0], [0.2, 0.3, 0.5])
+    np.testing.assert_allclose(probs[1][0, 0], [0.4, 0.6, 0.0])
+    with pytest.raises(ValueError, match="max_instances=1"):
+        _bus_masks(FusionServiceConfig(cameras=["a", "b"], max_instances=1), entry, [(h, w), (h, w)])
+
+
+def test_new_limits_are_validated():
+    from shared.config import load
+
+    with pytest.raises(ValueError, match="max_instances"):
+        load(FusionServiceConfig, None, ["max_instances=0"])
+    with pytest.raises(ValueError, match="max_depth_m"):
+        load(FusionServiceConfig, None, ["max_depth_m=-1"])
+    assert load(FusionServiceConfig, "deploy/fusion.yaml").max_instances == 64
