@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(json.dumps(results, indent=1))
             else:
                 bench.print_results(results)
-    except (DatasetError, ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (DatasetError, ValueError, OSError, RuntimeError) as exc:  # OSError: e.g. an --out that cannot be written
         print(f"d3f {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -12,6 +12,7 @@ import torch
 
 from shared.core.datasets import DatasetError, load_d3fields_frame
 from shared.core.fusion import DEFAULT_MU_M, DescriptorField, View, labels_to_probs
+from shared.files import save_npz
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +67,7 @@ def features(backend: str, image_path, out_path, weights=None, device: str = "cp
         spec.update(weights=weights, device=device)
     res = make_feature_backend(spec).extract(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     out = {"feats": res.feats, "scale": np.float64(res.scale)}
-    np.savez(out_path, **out)
+    save_npz(out_path, **out)
     return out
 
 
@@ -86,7 +87,7 @@ def masks(backend: str, data, time_index: int, out_path, queries: str = "", weig
            "labels": np.array(results[0].labels if results else [], dtype=str),
            "scores": results[0].scores if results else np.zeros(0, np.float32),
            "backend": np.array(backend)}
-    np.savez(out_path, **out)
+    save_npz(out_path, **out)
     return out
 
 
@@ -116,7 +117,7 @@ def query(data, time_index: int, points_path, out_path, mu: float = DEFAULT_MU_M
     out = {"dist": s.dist.numpy(), "valid": s.valid.numpy()}
     if layers:
         out["feats"] = s.layers["color"].numpy()
-    np.savez(out_path, **out)
+    save_npz(out_path, **out)
     return out
 
 
@@ -128,7 +129,7 @@ def keypoints(data, time_index: int, bounds, per_instance: int = 100, out_path=N
     res = extract_keypoints(frame.field, parse_bounds(bounds), per_instance=per_instance, masks=frame.masks,
                             feature_layer="color")
     if out_path is not None:
-        np.savez(out_path, points=res.points, instance=res.instance, feats=res.feats)
+        save_npz(out_path, points=res.points, instance=res.instance, feats=res.feats)
     return res
 
 
@@ -225,7 +226,7 @@ def demo(out_dir: str | Path, seed: int = 0, scene: str = "sim", task: str = "re
     log.info("%s scene written to %s", scene, out / "scene")
     frame = load_frame(out / "scene", 0, need_masks=True)
     kp = extract_keypoints(frame.field, bounds, per_instance=100, masks=frame.masks, feature_layer="color")
-    np.savez(out / "keypoints.npz", points=kp.points, instance=kp.instance, feats=kp.feats)
+    save_npz(out / "keypoints.npz", points=kp.points, instance=kp.instance, feats=kp.feats)
     fused_d = frame.field.evaluate(kp.points).dist.abs().numpy()
     result = {"scene": out / "scene", "keypoints": out / "keypoints.npz"}
     stats = {"keypoints_per_instance": np.bincount(kp.instance, minlength=frame.num_instances + 1)[1:].tolist(),

@@ -21,6 +21,7 @@ from services.sim.tasks import apply_state, make_episode, render_goal
 from services.sim.world import SimConfig, SimWorld
 from shared.core.datasets import write_d3fields_frame
 from shared.core.fusion import View
+from shared.files import save_npy, write_image, write_text
 
 log = logging.getLogger(__name__)
 
@@ -48,18 +49,18 @@ def render_episode(task: str, seed: int, steps: int, out_dir, style: str = "same
     try:
         gdir = out / "goal"
         gdir.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(gdir / "color.png"), cv2.cvtColor(goal.image, cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(gdir / "seg.png"), goal.seg.astype(np.uint16))
-        np.save(gdir / "camera_params.npy", _params(goal.approx_intrinsics))
-        np.save(gdir / "camera_extrinsics.npy", goal.approx_world_to_camera)
-        np.save(gdir / "true_camera_params.npy", _params(goal.intrinsics))
-        np.save(gdir / "true_camera_extrinsics.npy", goal.world_to_camera)
+        write_image(gdir / "color.png", cv2.cvtColor(goal.image, cv2.COLOR_RGB2BGR))
+        write_image(gdir / "seg.png", goal.seg.astype(np.uint16))
+        save_npy(gdir / "camera_params.npy", _params(goal.approx_intrinsics))
+        save_npy(gdir / "camera_extrinsics.npy", goal.approx_world_to_camera)
+        save_npy(gdir / "true_camera_params.npy", _params(goal.intrinsics))
+        save_npy(gdir / "true_camera_extrinsics.npy", goal.world_to_camera)
         meta = {"task": task, "seed": seed, "style": style, "steps": steps, "step_s": step_s,
                 "objects": [{"name": o.name, "category": o.category, "instance": o.instance} for o in world.objects],
                 "scored": ep.scored, "union_score": ep.union_score,
                 "start": {k: [list(map(float, p)), list(map(float, q))] for k, (p, q) in ep.start.items()},
                 "goal": {k: [list(map(float, p)), list(map(float, q))] for k, (p, q) in ep.goal.items()}}
-        (out / "task.json").write_text(json.dumps(meta, indent=1))
+        write_text(out / "task.json", json.dumps(meta, indent=1))
         for t in tqdm(range(steps), desc=f"render {task}", disable=steps < 3):
             rendered = world.render_all()
             views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color, camera_id=str(i))

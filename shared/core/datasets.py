@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from shared.core.fusion import View
+from shared.files import save_npy, write_image
 
 
 class DatasetError(ValueError):
@@ -134,15 +135,15 @@ def write_d3fields_frame(root: str | Path, time_index: int, views: list[View], s
             (cam / sub).mkdir(parents=True, exist_ok=True)
         if view.color is None:
             raise ValueError(f"view {i} has no colour to write")
-        cv2.imwrite(str(cam / "color" / f"{time_index}.png"), cv2.cvtColor(view.color, cv2.COLOR_RGB2BGR))
+        write_image(cam / "color" / f"{time_index}.png", cv2.cvtColor(view.color, cv2.COLOR_RGB2BGR))
         depth_mm = np.clip(np.round(view.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-        cv2.imwrite(str(cam / "depth" / f"{time_index}.png"), depth_mm)
-        np.save(cam / "camera_extrinsics.npy", np.asarray(view.world_to_camera, dtype=np.float64))
+        write_image(cam / "depth" / f"{time_index}.png", depth_mm)
+        save_npy(cam / "camera_extrinsics.npy", np.asarray(view.world_to_camera, dtype=np.float64))
         k = view.intrinsics
-        np.save(cam / "camera_params.npy", np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], dtype=np.float64))
+        save_npy(cam / "camera_params.npy", np.array([k[0, 0], k[1, 1], k[0, 2], k[1, 2]], dtype=np.float64))
         if segs is not None and segs[i] is not None:
-            cv2.imwrite(str(cam / "seg" / f"{time_index}.png"), segs[i].astype(np.uint16 if segs[i].max() > 255
-                                                                               else np.uint8))
+            write_image(cam / "seg" / f"{time_index}.png", segs[i].astype(np.uint16 if segs[i].max() > 255
+                                                                          else np.uint8))
 
 
 def load_7scenes_frames(root: str | Path, frame_ids: list[int]) -> list[View]:

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from shared.core.fusion import DescriptorField
+from shared.files import atomic_write
 
 # Instance colours (RGB uint8); index 0 = background.
 INSTANCE_PALETTE = np.array([[128, 128, 128], [230, 25, 75], [60, 180, 75], [0, 130, 200], [245, 130, 48],
@@ -87,7 +88,7 @@ def write_ply(path: str | Path, verts: np.ndarray, faces: np.ndarray, colors: np
     frec = np.empty(len(faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     frec["n"] = 3
     frec["idx"] = faces
-    with open(path, "wb") as fh:
+    with atomic_write(path, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vrec.tobytes())
         fh.write(frec.tobytes())

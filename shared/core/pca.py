@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.files import save_npz
+
 
 @dataclass
 class FeaturePCA:
@@ -45,8 +47,9 @@ class FeaturePCA:
         proj = (x - self.mean) @ self.components.T
         return np.clip((proj - self.lo) / (self.hi - self.lo), 0, 1)
 
-    def save(self, path: str | Path) -> None:
-        np.savez(path, mean=self.mean, components=self.components, lo=self.lo, hi=self.hi)
+    def save(self, path: str | Path) -> Path:
+        """Write the fit as .npz (atomically; ".npz" appended when missing); returns the path written."""
+        return save_npz(path, mean=self.mean, components=self.components, lo=self.lo, hi=self.hi)
 
     @classmethod
     def load(cls, path: str | Path) -> "FeaturePCA":

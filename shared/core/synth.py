@@ -224,9 +224,10 @@ class SynthScene:
     def write(self, out_dir: str | Path, time_index: int = 0) -> list[View]:
         """Write the scene in the D³Fields layout plus `camera_<i>/seg/<t>.png` and `scene.json` (ground truth)."""
         from shared.core.datasets import write_d3fields_frame
+        from shared.files import write_text
 
         views, segs = self.views()
         out = Path(out_dir)
         write_d3fields_frame(out, time_index, views, segs)
-        (out / "scene.json").write_text(self.to_json())
+        write_text(out / "scene.json", self.to_json())
         return views
