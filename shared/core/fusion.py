@@ -18,7 +18,7 @@ weighted `embedding_bag` per chunk of points, so no (views × points × channels
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -26,6 +26,10 @@ import torch.nn.functional as F
 
 DEFAULT_MU_M = 0.02
 DEFAULT_DELTA = 1e-6
+
+
+class Cancelled(Exception):
+    """A long evaluation stopped early because its `should_stop` hook said so."""
 
 
 @dataclass
@@ -82,7 +86,17 @@ class DescriptorField:
 
     Layers are per-view maps of any resolution with C channels (features, instance probabilities, …);
     `color` (fused RGB in [0, 1]) exists whenever every view has colour.
+
+    `should_stop`: optional callable checked between chunks of points; when it returns True the evaluation
+    raises Cancelled, so a service can stop mid-frame-set within one chunk's time (milliseconds).
     """
+
+    should_stop: Callable[[], bool] | None = None
+
+    def check_stop(self) -> None:
+        """Raise Cancelled if `should_stop` asks for it."""
+        if self.should_stop is not None and self.should_stop():
+            raise Cancelled("field evaluation cancelled")
 
     def __init__(self, views: Sequence[View], mu: float = DEFAULT_MU_M, delta: float = DEFAULT_DELTA,
                  device: str | torch.device = "cpu", chunk_points: int = 16384):
@@ -242,6 +256,7 @@ class DescriptorField:
         out = {name: torch.empty(n, self.layer_channels(name), dtype=self._layers[name].table.dtype, device=dev)
                for name in layers}
         for s in range(0, n, step):
+            self.check_stop()
             d, ok, vals, extra = self._chunk(pts[s:s + step], layers, details)
             dist[s:s + step] = d
             valid[s:s + step] = ok

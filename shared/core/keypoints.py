@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 
-from shared.core.fusion import DescriptorField
+from shared.core.fusion import Cancelled, DescriptorField
 
 MASK_LAYER = "masks"
 # A cell is split when some camera sees a surface within dist_thresh + COARSE_MARGIN × cell size of its
@@ -37,9 +37,10 @@ class KeypointResult:
     candidates_per_instance: dict
 
 
-def farthest_point_sampling(points: torch.Tensor, count: int) -> torch.Tensor:
+def farthest_point_sampling(points: torch.Tensor, count: int, should_stop=None) -> torch.Tensor:
     """Indices (min(count, n),) of a farthest point sample of points (n, 3); starts at the point farthest
-    from the centroid, so the result is deterministic."""
+    from the centroid, so the result is deterministic. `should_stop`: optional callable polled before each
+    pick; True raises Cancelled."""
     n = points.shape[0]
     if n == 0 or count <= 0:
         return torch.zeros(0, dtype=torch.long)
@@ -50,6 +51,8 @@ def farthest_point_sampling(points: torch.Tensor, count: int) -> torch.Tensor:
     chosen[0] = first
     best = ((pts - pts[first]) ** 2).sum(1)
     for i in range(1, count):
+        if should_stop is not None and should_stop():
+            raise Cancelled("farthest point sampling cancelled")
         nxt = torch.argmax(best)
         chosen[i] = nxt
         best = torch.minimum(best, ((pts - pts[nxt]) ** 2).sum(1))
@@ -69,6 +72,7 @@ def _dilated_mask_layer(field: DescriptorField, masks: list[np.ndarray], step: f
     """Register masks max-filtered by the image footprint of a cell of size `step` (pixels, per view)."""
     maps = []
     for view, m in zip(field.views, masks):
+        field.check_stop()
         depth = view.depth_m[view.depth_m > 0]
         z_near = float(depth.min()) if depth.size else 0.1
         f = float(max(view.intrinsics[0, 0], view.intrinsics[1, 1]))
@@ -89,6 +93,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     `masks`: per-view instance probabilities (H, W, M+1), channel 0 = background; used for the coarse
     test and registered as the field's "masks" layer if it does not have one. `instances`: indices 1..M
     to extract (default all). Each instance gets `per_instance` points when it has that many candidates.
+    Honours the field's `should_stop` hook (Cancelled) between chunks, levels and instances.
     """
     b = np.asarray(bounds, dtype=np.float64).reshape(3, 2)
     if not (b[:, 1] > b[:, 0]).all():
@@ -111,6 +116,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     pts = _grid(b[:, 0], b[:, 1], steps[0])
     evaluated = 0
     for level, step in enumerate(steps):
+        field.check_stop()
         final = level == len(steps) - 1
         if not final:
             name = f"_masks_dilated_{level}"
@@ -139,6 +145,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
             best = probs.argmax(1)
     all_pts, all_inst, candidates = [], [], {}
     for inst in wanted:
+        field.check_stop()
         sel = (best == inst) & (probs[:, inst] > prob_thresh)
         cand = pts[sel]
         if snap and cand.shape[0]:
@@ -156,7 +163,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
             _, first = np.unique(key.numpy(), return_index=True)
             cand = cand[torch.from_numpy(np.sort(first))]
         candidates[inst] = int(cand.shape[0])
-        chosen = cand[farthest_point_sampling(cand, per_instance)]
+        chosen = cand[farthest_point_sampling(cand, per_instance, field.should_stop)]
         all_pts.append(chosen)
         all_inst.append(torch.full((chosen.shape[0],), inst, dtype=torch.int32))
     points = torch.cat(all_pts) if all_pts else torch.zeros(0, 3)
