@@ -1,10 +1,14 @@
-"""What every service shares: logging set-up, heartbeats, a stop event wired to SIGINT/SIGTERM."""
+"""What every service shares: logging set-up, heartbeats, a stop event wired to SIGINT/SIGTERM, and the
+process entry point that guarantees a signalled service is gone within a second."""
 
 from __future__ import annotations
 
 import argparse
+import atexit
 import logging
+import os
 import signal
+import sys
 import threading
 import time
 
@@ -16,6 +20,9 @@ from shared.config import load
 from shared.messages import Heartbeat, InstanceMasks, RgbdFrame
 
 log = logging.getLogger(__name__)
+
+# After SIGINT/SIGTERM a service's loop gets this long to finish cleanly before the process exits anyway.
+STOP_GRACE_S = 0.8
 
 
 class Heartbeats:
@@ -75,11 +82,62 @@ def publish_frame(bus: Bus, rig: str, seq: int, stamp_ns: int, camera_id: str, c
                               instance_ids=ids))
 
 
-def service_main(name: str, config_cls, run, argv: list[str] | None = None) -> int:
-    """`d3f service <name> [--config FILE] [--set key=value ...]`: load the typed config, run until signalled."""
+def _exit_now(code: int) -> None:
+    """End the process at once: run the atexit handlers (log flushing among them), flush stdio, then skip
+    the interpreter's teardown of every module, which with torch loaded alone takes ~0.5 s."""
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:
+                pass
+        os._exit(code)
+
+
+def service_main(name: str, config_cls, run, argv: list[str] | None = None,
+                 grace_s: float = STOP_GRACE_S) -> int:
+    """`d3f service <name> [--config FILE] [--set key=value ...]`: load the typed config, run until signalled.
+
+    `run(cfg, stop)` works in a worker thread; the main thread only waits, because Python runs signal
+    handlers in the main thread and a main thread inside a long native call (a torch kernel, a blocking
+    read) would not run them until that call returns. After a signal the worker gets `grace_s` to notice
+    `stop` and clean up (close its session); then the process exits, at once, whether or not the worker is
+    done: a stop request is never held hostage by the work it stops (a worker stuck in native code, or not
+    checking `stop`, is abandoned). Exit status 0 for a signalled stop, 1 if the worker failed while
+    stopping. Without a signal, returns 0 when `run` returns and re-raises what it raised.
+    """
     p = argparse.ArgumentParser(prog=f"d3f service {name}")
     p.add_argument("--config", default=None, help="YAML file under deploy/")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     args = p.parse_args(argv)
-    run(load(config_cls, args.config, args.set), stop_on_signals())
+    cfg = load(config_cls, args.config, args.set)
+    stop = stop_on_signals()
+    done = threading.Event()
+    failure: list[BaseException] = []
+
+    def work():
+        try:
+            run(cfg, stop)
+        except BaseException as exc:  # handed to the main thread, which decides the exit
+            failure.append(exc)
+        finally:
+            done.set()
+
+    # A daemon thread: if it is abandoned after the grace period, it cannot keep the interpreter alive.
+    threading.Thread(target=work, name=f"{name}-service", daemon=True).start()
+    while not done.wait(0.05):
+        if stop.is_set():
+            if not done.wait(grace_s):
+                log.warning("%s: still busy %.1f s after the stop signal; exiting without waiting for it",
+                            name, grace_s)
+                _exit_now(0)
+            if failure:
+                log.error("%s failed while stopping", name, exc_info=failure[0])
+                _exit_now(1)
+            log.info("%s stopped", name)
+            _exit_now(0)
+    if failure:
+        raise failure[0]
     return 0

@@ -18,7 +18,7 @@ from services.fusion.assembler import FrameSetAssembler
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.core.fusion import DescriptorField, View, labels_to_probs
+from shared.core.fusion import Cancelled, DescriptorField, View, labels_to_probs
 from shared.core.keypoints import KeypointResult, extract_keypoints
 from shared.messages import InstanceMasks, KeypointSet, RgbdFrame
 
@@ -128,9 +128,10 @@ class FrameSetFuser:
         self.mask_backend = None if cfg.masks == "bus" else make_mask_backend(cfg.masks)
         self.feature_backend = None if cfg.features == "color" else make_feature_backend(cfg.features)
 
-    def __call__(self, entry: dict, warn=None) -> FusedSet:
+    def __call__(self, entry: dict, warn=None, should_stop=None) -> FusedSet:
         """Fuse one complete frame set {(camera, part): message}. Raises ValueError naming what is wrong with
-        a set that cannot be fused; `warn(text)` hears about problems that still leave a usable set."""
+        a set that cannot be fused; `warn(text)` hears about problems that still leave a usable set.
+        `should_stop()` returning True aborts the work with Cancelled within one chunk of points."""
         cfg = self.cfg
         views, blind = [], []
         for cam in cfg.cameras:
@@ -159,9 +160,15 @@ class FrameSetFuser:
             labels = [names[i] if i < len(names) else f"instance_{i + 1}" for i in range(num)]
             ids = np.arange(1, num + 1, dtype=np.int32)
         field = DescriptorField(views, mu=cfg.mu, device=cfg.device)
+        field.should_stop = should_stop
+        field.check_stop()
         layer = "color"
         if self.feature_backend is not None:
-            field.add_layer("feats", [self.feature_backend.extract(v.color).feats for v in views])
+            feats = []
+            for v in views:  # a backend may take seconds per image: check for a stop between them
+                field.check_stop()
+                feats.append(self.feature_backend.extract(v.color).feats)
+            field.add_layer("feats", feats)
             layer = "feats"
         res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
                                 feature_layer=layer)
@@ -197,8 +204,13 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
             seq, entry = item
             t0 = time.perf_counter()
             where = keys.all_rgbd(cfg.rig)
+            log.info("frame set %d: fusing", seq)
             try:
-                fused = fuser(entry, warn=lambda text: bus.report_error(where, f"frame set {seq}: {text}"))
+                fused = fuser(entry, warn=lambda text: bus.report_error(where, f"frame set {seq}: {text}"),
+                              should_stop=stop.is_set)
+            except Cancelled:
+                log.info("frame set %d: cancelled after %.2f s, stopping", seq, time.perf_counter() - t0)
+                break
             except ValueError as exc:  # bad data in one set must not stop the service
                 bus.report_error(where, f"frame set {seq}: {exc}")
                 continue
