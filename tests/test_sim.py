@@ -383,3 +383,38 @@ def test_a_backend_failure_mid_motion_stops_the_arm_and_the_service_goes_on(arm_
         assert bus.published[-1].TYPE == "arm_state" and bus.published[-1].mode == "ready"
     finally:
         service.close()
+
+
+def test_a_shutdown_signal_ends_a_motion_with_the_arm_held(arm_world, tmp_path):
+    import threading
+    import time
+
+    from services.arm.service import ArmService, ArmServiceConfig
+    from shared.messages import ArmCommand
+
+    world, _, kin = arm_world
+    stopping = threading.Event()
+
+    class SignalMidway(_FailsOnSend):
+        def send_joint_target(self, q_rad):
+            if self.sent == 25:
+                stopping.set()  # SIGTERM arrives while the arm is moving
+            super().send_joint_target(q_rad)
+
+    backend = SignalMidway(world, 10**9)
+    bus = _RecordingBus()
+    cfg = ArmServiceConfig(rig="r", speed_scale=1.0, operator_socket=str(tmp_path / "op" / "arm.sock"),
+                           base_xyz_m=list(world.mount.xyz_m))
+    service = ArmService(cfg, bus, backend=backend, stopping=stopping)
+    try:
+        q1 = world.arm_state().q_rad.copy()
+        q1[0] += 0.8
+        bus.callback("k", ArmCommand(rig="r", seq=1, stamp_ns=time.time_ns(), kind="joint_position",
+                                     joint_positions=q1))
+        service.step()
+        assert 25 <= backend.sent <= 27 and backend.holds and backend.holds[-1] is not None
+        world.step(1.0)
+        s = world.arm_state()
+        assert np.abs(s.dq_rad_s).max() < 0.05 and abs(s.q_rad[0] - q1[0]) > 0.3
+    finally:
+        service.close()

@@ -144,8 +144,10 @@ class ArmService:
     """The arm process: bus commands → age check → safety layer (controller) → backend; state and safety
     events out; the operator's socket for clearing the e-stop. `run` is its control loop."""
 
-    def __init__(self, cfg: ArmServiceConfig, bus: Bus, backend: ArmBackend | None = None):
+    def __init__(self, cfg: ArmServiceConfig, bus: Bus, backend: ArmBackend | None = None,
+                 stopping: threading.Event | None = None):
         self.cfg, self.bus = cfg, bus
+        self.stopping = stopping or threading.Event()  # the process is shutting down: end motions now
         self.mount = ArmMount(cfg.base_xyz_m, cfg.base_rpy_rad)
         self.kin = Gen3Kinematics(mount=self.mount)
         self.backend = backend if backend is not None else make_backend(cfg.backend, bus, cfg)
@@ -212,6 +214,8 @@ class ArmService:
 
     # -- control thread -------------------------------------------------------------------------------------
     def _interrupt(self):
+        if self.stopping.is_set():
+            return "the arm service is stopping"
         return "stop commanded" if self.urgent.is_set() else None
 
     def handle(self, cmd: ArmCommand) -> None:
@@ -299,7 +303,7 @@ def run(cfg: ArmServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
     service = None
     beats = None
     try:
-        service = ArmService(cfg, bus)
+        service = ArmService(cfg, bus, stopping=stop)
         beats = Heartbeats(bus, "arm", status=lambda: "estop" if service.ctl.estop.engaged else "ok")
         while not stop.is_set():
             service.step()
