@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from shared.core.fusion import DescriptorField, View, labels_to_probs
 from shared.core.synth import look_at
@@ -13,33 +14,36 @@ DELTA = 1e-6
 
 # -- reference ------------------------------------------------------------------------------------------------
 def oracle(points, views, layer_maps=None, mu=MU, delta=DELTA):
-    """Eq. 3–7 point by point per view, float64, the original's conventions (DESIGN.md).
+    """Eq. 3–7 point by point per view, float64, the original's conventions (DESIGN.md): inside when the
+    nearest pixel round(u), round(v) is in the image, depth at that pixel, layers bilinear on the map with
+    taps off the map counting 0.
 
     Returns dist (N,), valid (N,), fused layer (N, C) or None, and `ambiguous` (N,): points within a hair
-    of a decision boundary (rounding of the depth pixel, the image border, d = −μ), where float32 and
-    float64 may legitimately disagree."""
+    of a decision boundary (rounding of the depth pixel, which includes the image border at u = −0.5 and
+    W − 0.5, the near limit, d = −μ), where float32 and float64 may legitimately disagree."""
     n = len(points)
     num = np.zeros(n)
     cnt = np.zeros(n)
     feat = None if layer_maps is None else np.zeros((n, layer_maps[0].shape[2]))
     ambiguous = np.zeros(n, bool)
+    eps = 1e-3
     for vi, view in enumerate(views):
         h, w = view.depth_m.shape
         for j, x in enumerate(points):
             cam = view.world_to_camera[:3, :3] @ x + view.world_to_camera[:3, 3]
             z = cam[2]
-            if z <= 0:
+            if abs(z - 1e-4) < 1e-9:
+                ambiguous[j] = True
+            if z < 1e-4:
                 continue
             uvw = view.intrinsics @ cam
             u, v = uvw[0] / z, uvw[1] / z
-            eps = 1e-3
-            if min(abs(u), abs(u - (w - 1)), abs(v), abs(v - (h - 1))) < eps:
-                ambiguous[j] = True
-            if not (0 <= u <= w - 1 and 0 <= v <= h - 1):
-                continue
             if abs((u % 1) - 0.5) < eps or abs((v % 1) - 0.5) < eps:
                 ambiguous[j] = True
-            r = view.depth_m[int(np.rint(v)), int(np.rint(u))]
+            col, row = int(np.rint(u)), int(np.rint(v))
+            if not (0 <= col <= w - 1 and 0 <= row <= h - 1):
+                continue
+            r = view.depth_m[row, col]
             if r <= 0:
                 continue
             d = r - z
@@ -55,10 +59,12 @@ def oracle(points, views, layer_maps=None, mu=MU, delta=DELTA):
                 fx_ = u / (w - 1) * (mw - 1)
                 fy_ = v / (h - 1) * (mh - 1)
                 x0, y0 = int(np.floor(fx_)), int(np.floor(fy_))
-                x1, y1 = min(x0 + 1, mw - 1), min(y0 + 1, mh - 1)
                 ax, ay = fx_ - x0, fy_ - y0
-                val = ((1 - ax) * (1 - ay) * m[y0, x0] + ax * (1 - ay) * m[y0, x1]
-                       + (1 - ax) * ay * m[y1, x0] + ax * ay * m[y1, x1])
+                val = np.zeros(m.shape[2])
+                for yy, wy in ((y0, 1 - ay), (y0 + 1, ay)):
+                    for xx, wx in ((x0, 1 - ax), (x0 + 1, ax)):
+                        if 0 <= yy < mh and 0 <= xx < mw:  # zero padding: taps off the map add nothing
+                            val += wy * wx * m[yy, xx]
                 wgt = np.exp(min(mu - abs(d), 0) / mu)
                 feat[j] += wgt * val
     dist = num / (delta + cnt)
@@ -91,8 +97,10 @@ def test_matches_reference_on_random_scenes(seed):
     near = []
     for v in views:
         h, w = v.depth_m.shape
-        uv = rng.uniform([0, 0], [w - 1, h - 1], (150, 2))
-        z = v.depth_m[np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)] + rng.uniform(-0.04, 0.04, 150)
+        uv = rng.uniform([-0.6, -0.6], [w - 0.4, h - 0.4], (150, 2))  # the half-pixel band around the image too
+        rows = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(int)
+        cols = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(int)
+        z = v.depth_m[rows, cols] + rng.uniform(-0.04, 0.04, 150)
         cam = np.stack([(uv[:, 0] - v.intrinsics[0, 2]) / v.intrinsics[0, 0] * z,
                         (uv[:, 1] - v.intrinsics[1, 2]) / v.intrinsics[1, 1] * z, z], 1)
         c2w = np.linalg.inv(v.world_to_camera)
@@ -109,6 +117,15 @@ def test_matches_reference_on_random_scenes(seed):
     behind_some = np.array([[(v.world_to_camera[:3, :3] @ p + v.world_to_camera[:3, 3])[2] < 0 for v in views]
                             for p in pts]).any(1)
     assert behind_some.sum() > 50  # the case is really exercised
+    in_band = np.zeros(len(pts), bool)  # seen by some view only through the half-pixel band around its image
+    for v in views:
+        h, w = v.depth_m.shape
+        cam = pts @ v.world_to_camera[:3, :3].T + v.world_to_camera[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (cam @ v.intrinsics.T)[:, :2] / cam[:, 2:]
+        kept = (cam[:, 2] > 0) & (np.rint(uv) >= 0).all(1) & (np.rint(uv) <= [w - 1, h - 1]).all(1)
+        in_band |= kept & ((uv < 0) | (uv > [w - 1, h - 1])).any(1)
+    assert (in_band & ref_v & keep).sum() > 10
     assert ref_v.sum() > 50 and (~ref_v).sum() > 50
     np.testing.assert_array_equal(s.valid.numpy()[keep], ref_v[keep])
     np.testing.assert_allclose(s.dist.numpy()[keep], ref_d[keep], atol=1e-4)
@@ -287,3 +304,128 @@ def test_sample_in_view_picks_one_view(rng):
                        for p, w in zip(pts, which)])
     np.testing.assert_allclose(out[inside, 0], which[inside] + 1.0, rtol=1e-5)
     assert np.all(out[~inside] == 0)
+
+
+# -- the image border, against the original's grid_sample --------------------------------------------------------
+def grid_sample_reference(points, views, maps, mu=MU, delta=DELTA):
+    """Eq. 3–7 written as the original evaluates them, float32: `grid_sample` on u/(W−1)·2−1 with
+    align_corners=True and zero padding, depth nearest, layers bilinear. A view counts only where the point is
+    at least 0.1 mm in front of it (the original's |z| ≥ 1e-4, restricted to z > 0 as DESIGN.md states).
+
+    points (N, 3) world metres; maps: name → per-view (h, w, C) maps. Returns dist (N,) metres (0 where no
+    view is valid), valid (N,) bool, name → fused (N, C), pixel coordinates uv (K, N, 2) and `inside`
+    (K, N), where nearest sampling lands on a pixel of the image."""
+    pts = torch.as_tensor(points, dtype=torch.float32)
+    dists, vis, wts, uvs, inside = [], [], [], [], []
+    sampled = {name: [] for name in maps}
+    for i, view in enumerate(views):
+        h, w = view.depth_m.shape
+        rt = torch.as_tensor(view.world_to_camera[:3], dtype=torch.float32)
+        k = torch.as_tensor(view.intrinsics, dtype=torch.float32)
+        cam = pts @ rt[:, :3].T + rt[:, 3]
+        z = cam[:, 2]
+        front = z >= 1e-4
+        # The original's projection: a point behind the camera lands on the image point-mirrored.
+        uv = (cam @ k.T)[:, :2] / torch.where(z.abs() < 1e-4, torch.full_like(z, 1e-3), z)[:, None]
+        grid = torch.stack([uv[:, 0] / (w - 1) * 2 - 1, uv[:, 1] / (h - 1) * 2 - 1], -1)[None, None]
+
+        def sample(img, mode):  # img (C, h, w) → (N, C)
+            return F.grid_sample(img[None], grid, mode=mode, padding_mode="zeros", align_corners=True)[0, :, 0].T
+
+        r = sample(torch.as_tensor(view.depth_m, dtype=torch.float32)[None], "nearest")[:, 0]
+        inside.append(sample(torch.ones(1, h, w), "nearest")[:, 0] > 0)
+        d = r - z
+        ok = (r > 0) & front & (d > -mu)
+        dists.append(d.clamp(-mu, mu))
+        vis.append(ok.float())
+        wts.append(torch.exp(torch.clamp(mu - d.abs(), max=0) / mu))
+        uvs.append(uv)
+        for name, per_view in maps.items():
+            sampled[name].append(sample(torch.as_tensor(per_view[i], dtype=torch.float32).permute(2, 0, 1),
+                                        "bilinear"))
+    v = torch.stack(vis)
+    denom = delta + v.sum(0)
+    dist = (torch.stack(dists) * v).sum(0) / denom
+    coef = v * torch.stack(wts)
+    fused = {name: (torch.stack(s) * coef[..., None]).sum(0) / denom[:, None] for name, s in sampled.items()}
+    return dist, v.sum(0) > 0, fused, torch.stack(uvs), torch.stack(inside)
+
+
+def _border_views(rng):
+    """Three cameras at z = 0 looking along world +z, with power-of-two focal lengths and dyadic principal
+    points and positions, so that the pixel coordinates of dyadic points at z = ±1, 0.5 are exact in float32
+    whatever the order of operations: a point put at u = −0.5 is at −0.5 in every implementation, and only
+    the sampling rule decides. Image sizes where grid_sample keeps and where it drops an exact half pixel."""
+    views = []
+    for i, (h, w) in enumerate([(7, 6), (6, 5), (9, 12)]):
+        w2c = np.eye(4)
+        w2c[:2, 3] = [0.125 * i, -0.0625 * i]
+        intr = np.array([[8.0, 0, (w - 1) / 2 + 0.25], [0, 8.0, (h - 1) / 2 - 0.25], [0, 0, 1]])
+        depth = (1 + rng.uniform(-0.03, 0.03, (h, w))).astype(np.float32)
+        depth[rng.random((h, w)) < 0.1] = 0  # holes, some on the border rows and columns
+        views.append(View(depth, intr, w2c, camera_id=str(i)))
+    return views
+
+
+def _points_at_pixels(view, uv, z):
+    """World points (n, 3) that view projects to pixel coordinates uv (n, 2) at camera depth z (n,) metres."""
+    k = view.intrinsics
+    cam = np.stack([(uv[:, 0] - k[0, 2]) / k[0, 0] * z, (uv[:, 1] - k[1, 2]) / k[1, 1] * z, z], 1)
+    c2w = np.linalg.inv(view.world_to_camera)
+    return cam @ c2w[:3, :3].T + c2w[:3, 3]
+
+
+def test_half_pixel_border_band_matches_the_originals_grid_sample(rng):
+    """Points in the half-pixel band around the image (u ∈ [−0.5, 0) or (W−1, W−0.5]), exactly on its
+    edges, a hair outside it, behind the cameras and at the near plane: validity, distance, a low-resolution
+    feature layer and full-resolution masks equal the original's grid_sample evaluation."""
+    views = _border_views(rng)
+    eps = 2.0 ** -12
+
+    def edges(n):  # pixel coordinates along an axis of n pixels, crowded at both borders
+        return [-0.5 - eps, -0.5, -0.5 + eps, -0.25, 0.0, 0.5, 1.5, n - 1.5, n - 1, n - 0.75,
+                n - 0.5 - eps, n - 0.5, n - 0.5 + eps]
+
+    groups, targets = [], []
+    for i, view in enumerate(views):
+        h, w = view.depth_m.shape
+        uv = np.array([(u, v) for u in edges(w) for v in edges(h)])
+        ones = np.ones(len(uv))
+        for z in (1.0, 0.5, -1.0):  # on the depth (d within ±3 cm); 0.5 m in front of it; behind the camera
+            groups.append(_points_at_pixels(view, uv, ones * z))
+            targets.append((i, z, uv))
+    principal = [np.array([[v.intrinsics[0, 2], v.intrinsics[1, 2]]]) for v in views]
+    near = np.concatenate([_points_at_pixels(v, c, np.array([2.0 ** -15])) for v, c in zip(views, principal)])
+    pts = np.concatenate(groups + [near]).astype(np.float32)
+    feats = [rng.standard_normal((int(rng.integers(3, 6)), int(rng.integers(3, 6)), 5)).astype(np.float32)
+             for _ in views]
+    masks = [labels_to_probs(rng.integers(0, 3, v.depth_m.shape), 2) for v in views]
+    ref_d, ref_v, ref_l, uv, inside = grid_sample_reference(pts, views, {"feats": feats, "masks": masks})
+
+    # The construction holds: every point sits exactly at its intended pixel coordinates.
+    start = 0
+    for i, z, want in targets:
+        np.testing.assert_array_equal(uv[i, start:start + len(want)].numpy(), want.astype(np.float32))
+        start += len(want)
+    # The cases are really there: valid points seen only through the band, exact half-pixel edges both kept
+    # and dropped (grid_sample rounds half to even after its own normalisation round trip), points behind
+    # the cameras that project onto positive depth, and near-plane points onto positive depth.
+    size = torch.tensor([v.depth_m.shape[::-1] for v in views], dtype=torch.float32)[:, None, :]
+    band = inside & ((uv < 0) | (uv > size - 1)).any(-1)
+    assert int((ref_v & band.any(0) & ~(inside & ~band).any(0)).sum()) > 20
+    edge = ((uv == -0.5) | (uv == size - 0.5)).any(-1)
+    front = torch.as_tensor(pts[:, 2] > 0)
+    assert int((edge & inside & front).sum()) > 10 and int((edge & ~inside & front).sum()) > 10
+    behind = ~front & inside.any(0)
+    assert int(behind.sum()) > 100 and not ref_v[behind].any()
+    assert not ref_v[-len(views):].any()
+
+    field = DescriptorField(views, chunk_points=101)  # several chunks, ragged last one
+    field.add_layer("feats", feats)
+    field.add_layer("masks", masks)
+    s = field.evaluate(pts, layers=("feats", "masks"))
+    np.testing.assert_array_equal(s.valid.numpy(), ref_v.numpy())
+    ok = ref_v.numpy()
+    np.testing.assert_allclose(s.dist.numpy()[ok], ref_d.numpy()[ok], atol=1e-6)
+    for name in ("feats", "masks"):
+        np.testing.assert_allclose(s.layers[name].numpy(), ref_l[name].numpy(), atol=1e-5, err_msg=name)

@@ -1,12 +1,17 @@
 """Multi-view fusion of the D³Fields implicit field (paper Eq. 3–7), pure torch.
 
-Conventions (those of the original implementation):
+Conventions (those of the original implementation, which samples with `grid_sample(align_corners=True,
+padding_mode="zeros")` on the grid g = u/(W−1)·2−1, v/(H−1)·2−1):
 - A point x (world frame, metres) is taken into camera i by the world→camera extrinsics T_i; r_i is its z.
-- Pixel convention: column i / row j has its centre at (u, v) = (i, j), like cx, cy. A point projects
-  into the image when 0 ≤ u ≤ W−1 and 0 ≤ v ≤ H−1 and z > 0.
-- Depth is sampled nearest (rounded u, v); maps (colour, features, masks) bilinearly, with the map's corner
-  cells aligned to the image's corner pixels (`align_corners=True` on u/(W−1), v/(H−1)), whatever the map's
-  resolution.
+  The view can count only when z ≥ 1e-4 m (the original rejects |z| < 1e-4; behind the camera is rejected
+  too, which the original's projection does not do).
+- Pixel convention: column i / row j has its centre at (u, v) = (i, j), like cx, cy.
+- Depth is sampled nearest: at the pixel round(u), round(v), rounded half to even after grid_sample's own
+  round trip through g, so the point is inside the image when those lie in [0, W−1] × [0, H−1], i.e.
+  u ∈ [−0.5, W−0.5) up to how exact halves round. Outside, the depth is 0 and the view does not count.
+- Maps (colour, features, masks) are sampled bilinearly on g, their corner cells aligned to the image's
+  corner pixels whatever the map's resolution, and corner taps that fall outside the map contribute 0
+  (zero padding, not clamping): in the half-pixel band around the image a map fades towards 0.
 - View i is valid for x when its depth there is > 0, x projects into it, and d_i = r'_i − r_i > −μ.
 - d = Σ v_i clamp(d_i, ±μ) / (δ + Σ v_i); layers f = Σ v_i w_i f_i / (δ + Σ v_i), with
   w_i = exp(min(μ − |d_i|, 0) / μ).
@@ -72,9 +77,9 @@ class FieldSample:
 
 @dataclass
 class _Layer:
-    table: torch.Tensor  # (Σ h_k·w_k, C), channel-last, all views stacked
-    offsets: torch.Tensor  # (K,) first row of each view
-    sizes: torch.Tensor  # (K, 2) float (h_k, w_k)
+    table: torch.Tensor  # (Σ (h_k+2)·(w_k+2), C), channel-last, each view's map inside a border of zeros
+    offsets: torch.Tensor  # (K,) first row of each view's padded map
+    sizes: torch.Tensor  # (K, 2) float (h_k, w_k), the map without its border
 
 
 class DescriptorField:
@@ -104,6 +109,13 @@ class DescriptorField:
         self._img_hw = torch.tensor(hw, dtype=torch.float32, device=dev)  # (K, 2) H, W
         if (self._img_hw < 2).any():
             raise ValueError("images must be at least 2×2 pixels")
+        self._img_hw_m1 = self._img_hw - 1  # (K, 2) H − 1, W − 1: the grid's scale
+        self._img_hw_half = self._img_hw_m1 / 2  # grid_sample's un-normalisation factor (exact)
+        # The original divides by the Python int W − 1. Torch does that as a true division on the CPU but, on
+        # CUDA, as a product with the float32 reciprocal computed on the host, which rounds differently at
+        # exact half pixels; the grid is computed the way the original's device computes it.
+        self._grid_by_reciprocal = self.device.type == "cuda"
+        self._img_hw_inv = (1 / torch.tensor(hw, dtype=torch.float32).sub(1)).to(dev)  # (K, 2)
         sizes = [h * w for h, w in hw]
         self._depth_offsets = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.long, device=dev)
         self._img_w_long = torch.tensor([w for _, w in hw], dtype=torch.long, device=dev)
@@ -118,9 +130,9 @@ class DescriptorField:
         """Register per-view maps (h_k, w_k, C), numpy or torch, one per view, any resolution, same C."""
         if len(maps) != self.num_views:
             raise ValueError(f"layer {name}: {len(maps)} maps for {self.num_views} views")
-        tabs, offsets, sizes, channels, start = [], [], [], None, 0
+        tensors, offsets, sizes, channels, start = [], [], [], None, 0
         for i, m in enumerate(maps):
-            # Decoded messages hold read-only buffers; torch wants writable memory, and cat copies anyway.
+            # Decoded messages hold read-only buffers; torch wants writable memory, and the table copies anyway.
             t = torch.from_numpy(np.array(m)) if isinstance(m, np.ndarray) and not m.flags.writeable else torch.as_tensor(m)
             if t.ndim != 3:
                 raise ValueError(f"layer {name}, view {i}: map must be (h, w, C), got {tuple(t.shape)}")
@@ -131,12 +143,16 @@ class DescriptorField:
                 raise ValueError(f"layer {name}, view {i}: {c} channels, view 0 has {channels}")
             if h < 1 or w < 1:
                 raise ValueError(f"layer {name}, view {i}: empty map")
-            tabs.append(t.reshape(h * w, c).to(self.device, dtype))
+            tensors.append(t)
             offsets.append(start)
             sizes.append((h, w))
-            start += h * w
-        self._layers[name] = _Layer(torch.cat(tabs).contiguous(),
-                                    torch.tensor(offsets, dtype=torch.long, device=self.device),
+            start += (h + 2) * (w + 2)
+        # Each map sits inside a one-cell border of zeros: bilinear taps that fall off the map read 0, which is
+        # grid_sample's zero padding, without a per-tap bounds test.
+        table = torch.zeros(start, channels, dtype=dtype, device=self.device)
+        for t, off, (h, w) in zip(tensors, offsets, sizes):
+            table[off:off + (h + 2) * (w + 2)].view(h + 2, w + 2, channels)[1:-1, 1:-1] = t
+        self._layers[name] = _Layer(table, torch.tensor(offsets, dtype=torch.long, device=self.device),
                                     torch.tensor(sizes, dtype=torch.float32, device=self.device))
 
     @property
@@ -148,27 +164,39 @@ class DescriptorField:
 
     # -- evaluation ---------------------------------------------------------------------------------------
     def _project(self, pts: torch.Tensor):
-        """pts (n, 3) → camera z, u, v (K, n) and the in-image mask (K, n)."""
+        """pts (n, 3) world metres → camera z (K, n) metres; the grid gx, gy (K, n) = u/(W−1)·2−1,
+        v/(H−1)·2−1 (−1 and 1 at the corner pixels' centres; 0 where outside); the in-image mask (K, n);
+        the flat index (K, n) of the nearest depth pixel (0 where outside)."""
         cam = torch.einsum("kij,nj->kni", self._rot, pts) + self._trans[:, None, :]
         z = cam[..., 2]
-        in_front = z > 1e-9
+        in_front = z >= 1e-4
         z_safe = torch.where(in_front, z, torch.ones_like(z))
         k = self._intr
         x = cam[..., 0] / z_safe
         y = cam[..., 1] / z_safe
         u = k[:, 0, 0, None] * x + k[:, 0, 1, None] * y + k[:, 0, 2, None]
         v = k[:, 1, 1, None] * y + k[:, 1, 2, None]
-        hh = self._img_hw[:, 0, None]
-        ww = self._img_hw[:, 1, None]
-        inside = in_front & (u >= 0) & (u <= ww - 1) & (v >= 0) & (v <= hh - 1)
+        # The original's grid, then grid_sample's un-normalisation and nearest rounding (half to even), op for
+        # op in float32: whether a point at exactly half a pixel off the image is kept depends on the rounding
+        # error of that round trip, so it is reproduced rather than simplified to round(u).
+        hh1 = self._img_hw_m1[:, 0, None]
+        ww1 = self._img_hw_m1[:, 1, None]
+        if self._grid_by_reciprocal:
+            gx = u * self._img_hw_inv[:, 1, None] * 2 - 1
+            gy = v * self._img_hw_inv[:, 0, None] * 2 - 1
+        else:
+            gx = u / ww1 * 2 - 1
+            gy = v / hh1 * 2 - 1
+        col = torch.round((gx + 1) * self._img_hw_half[:, 1, None])
+        row = torch.round((gy + 1) * self._img_hw_half[:, 0, None])
+        inside = in_front & (col >= 0) & (col <= ww1) & (row >= 0) & (row <= hh1)
         zero = torch.zeros_like(u)
-        return z, torch.where(inside, u, zero), torch.where(inside, v, zero), inside
+        idx = (self._depth_offsets[:, None] + torch.where(inside, row, zero).long() * self._img_w_long[:, None]
+               + torch.where(inside, col, zero).long())
+        return z, torch.where(inside, gx, zero), torch.where(inside, gy, zero), inside, idx
 
     def _chunk(self, pts: torch.Tensor, layers: Sequence[str], want_details: bool):
-        z, u, v, inside = self._project(pts)
-        ui = torch.round(u).long()
-        vi = torch.round(v).long()
-        idx = self._depth_offsets[:, None] + vi * self._img_w_long[:, None] + ui
+        z, gx, gy, inside, idx = self._project(pts)
         r = self._depth_flat[idx]
         d = r - z
         has_depth = inside & (r > 0)
@@ -186,29 +214,30 @@ class DescriptorField:
             w = torch.exp(torch.clamp(self.mu - d.abs(), max=0.0) / self.mu)
             coef = torch.where(vis, w, torch.zeros_like(w)) / denom  # (K, n)
             for name in layers:
-                out[name] = self._sample_layer(self._layers[name], u, v, coef)
+                out[name] = self._sample_layer(self._layers[name], gx, gy, coef)
         return dist, valid, out, details
 
-    def _sample_layer(self, layer: _Layer, u, v, coef) -> torch.Tensor:
-        """Bilinear samples of `layer` at image coordinates u, v (K, n), weighted per view by coef (K, n) and
-        summed over views: (n, C)."""
+    def _sample_layer(self, layer: _Layer, gx, gy, coef) -> torch.Tensor:
+        """Bilinear samples of `layer` on the grid gx, gy (K, n) (see `_project`), weighted per view by
+        coef (K, n) and summed over views: (n, C). Like grid_sample(align_corners=True, padding_mode="zeros")."""
         mh = layer.sizes[:, 0, None]
         mw = layer.sizes[:, 1, None]
-        x = u * ((mw - 1) / (self._img_hw[:, 1, None] - 1))
-        y = v * ((mh - 1) / (self._img_hw[:, 0, None] - 1))
-        # x0 ≤ w − 2 keeps the right/bottom neighbours inside the map; a 1-wide map repeats its column.
-        x0 = torch.minimum(torch.floor(x), (mw - 2).clamp(min=0))
-        y0 = torch.minimum(torch.floor(y), (mh - 2).clamp(min=0))
-        fx = (x - x0).clamp(0, 1)
-        fy = (y - y0).clamp(0, 1)
-        step_x = (mw > 1).long()
-        step_y = (mh > 1).long() * mw.long()
-        i00 = layer.offsets[:, None] + y0.long() * mw.long() + x0.long()
-        idx = torch.stack([i00, i00 + step_x, i00 + step_y, i00 + step_y + step_x], dim=-1)  # (K, n, 4)
-        gx = fx * coef
-        hx = coef - gx
-        wts = torch.stack([hx * (1 - fy), gx * (1 - fy), hx * fy, gx * fy], dim=-1)
-        n = u.shape[1]
+        # Map coordinates as grid_sample un-normalises them, shifted by one into the zero-bordered map. Within
+        # the border nothing changes; beyond it (maps over twice the image's resolution) both taps read zeros.
+        x = torch.minimum(((gx + 1) * ((mw - 1) / 2) + 1).clamp(min=0), mw + 1)
+        y = torch.minimum(((gy + 1) * ((mh - 1) / 2) + 1).clamp(min=0), mh + 1)
+        # x0 ≤ w keeps the right neighbour inside the bordered map at its far edge (where fx = 1).
+        x0 = torch.minimum(torch.floor(x), mw)
+        y0 = torch.minimum(torch.floor(y), mh)
+        fx = x - x0
+        fy = y - y0
+        row = mw.long() + 2
+        i00 = layer.offsets[:, None] + y0.long() * row + x0.long()
+        idx = torch.stack([i00, i00 + 1, i00 + row, i00 + row + 1], dim=-1)  # (K, n, 4)
+        ax = fx * coef
+        bx = coef - ax
+        wts = torch.stack([bx * (1 - fy), ax * (1 - fy), bx * fy, ax * fy], dim=-1)
+        n = gx.shape[1]
         idx = idx.transpose(0, 1).reshape(n, -1)
         wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
         return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
@@ -264,9 +293,7 @@ class DescriptorField:
         step = max(1, self.chunk_points)
         for s in range(0, pts.shape[0], step):
             p = pts[s:s + step]
-            z, u, v, inside = self._project(p)
-            idx = (self._depth_offsets[:, None] + torch.round(v).long() * self._img_w_long[:, None]
-                   + torch.round(u).long())
+            z, _, _, inside, idx = self._project(p)
             r = self._depth_flat[idx]
             d = r - z
             vis = inside & (r > 0) & (d > -self.mu)
@@ -291,9 +318,9 @@ class DescriptorField:
         out = torch.empty(pts.shape[0], layer.table.shape[1], dtype=layer.table.dtype, device=self.device)
         step = max(1, self.chunk_points)
         for s in range(0, pts.shape[0], step):
-            _, u, v, inside = self._project(pts[s:s + step])
-            coef = F.one_hot(views[s:s + step], self.num_views).T.to(u.dtype) * inside.to(u.dtype)
-            out[s:s + step] = self._sample_layer(layer, u, v, coef)
+            _, gx, gy, inside, _ = self._project(pts[s:s + step])
+            coef = F.one_hot(views[s:s + step], self.num_views).T.to(gx.dtype) * inside.to(gx.dtype)
+            out[s:s + step] = self._sample_layer(layer, gx, gy, coef)
         return out
 
     def distance(self, points) -> tuple[torch.Tensor, torch.Tensor]:
