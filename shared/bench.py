@@ -58,30 +58,34 @@ def measure(fn, repeats: int = 3):
 # -- the original's way of evaluating features ---------------------------------------------------------------
 def baseline_fused_features(points: torch.Tensor, views: list[View], feats_chw: list[torch.Tensor],
                             mu: float = 0.02, delta: float = 1e-6):
-    """Eq. 3–7 as the original evaluates them: per view, `grid_sample` on a (1, C, h, w) fp32 map with
-    align_corners=True, every view's (N, C) result stacked before the weighted sum. Returns dist, valid,
-    feats (N, C)."""
+    """Eq. 3–7 as the original evaluates them: per view, `grid_sample` on u/(W−1)·2−1 with align_corners=True
+    and zero padding (depth nearest, so a view counts where the rounded pixel is in the image; a (1, C, h, w)
+    fp32 map bilinear), every view's (N, C) result stacked before the weighted sum. Points (N, 3) world
+    metres; feats_chw per view (C, h, w). Returns dist (N,) metres, valid (N,), feats (N, C)."""
     dists, vis, wts, sampled = [], [], [], []
     for view, fmap in zip(views, feats_chw):
         w2c = torch.as_tensor(view.world_to_camera, dtype=torch.float32)
         k = torch.as_tensor(view.intrinsics, dtype=torch.float32)
         cam = points @ w2c[:3, :3].T + w2c[:3, 3]
         z = cam[:, 2]
+        # The original's guard against dividing by ~0; points behind the camera are dropped below (the
+        # original keeps them, point-mirrored onto the image), as DESIGN.md states and the project does.
         uvw = cam @ k.T
-        u = uvw[:, 0] / z
-        v = uvw[:, 1] / z
+        z_div = torch.where(z.abs() < 1e-4, torch.full_like(z, 1e-3), z)
+        u = uvw[:, 0] / z_div
+        v = uvw[:, 1] / z_div
         hgt, wid = view.depth_m.shape
-        inside = (z > 1e-9) & (u >= 0) & (u <= wid - 1) & (v >= 0) & (v <= hgt - 1)
-        grid = torch.stack([u / (wid - 1) * 2 - 1, v / (hgt - 1) * 2 - 1], dim=-1)
-        grid = torch.where(inside[:, None], grid, torch.zeros_like(grid))[None, None]
+        grid = torch.stack([u / (wid - 1) * 2 - 1, v / (hgt - 1) * 2 - 1], dim=-1)[None, None]
         depth = torch.as_tensor(view.depth_m, dtype=torch.float32)[None, None]
-        r = F.grid_sample(depth, grid, mode="nearest", align_corners=True)[0, 0, 0]
+        # Off the image the zero padding reads depth 0, so no separate in-image test is needed.
+        r = F.grid_sample(depth, grid, mode="nearest", padding_mode="zeros", align_corners=True)[0, 0, 0]
         d = r - z
-        ok = inside & (r > 0) & (d > -mu)
+        ok = (z >= 1e-4) & (r > 0) & (d > -mu)
         dists.append(d.clamp(-mu, mu))
         vis.append(ok.float())
         wts.append(torch.exp(torch.clamp(mu - d.abs(), max=0) / mu))
-        sampled.append(F.grid_sample(fmap[None], grid, mode="bilinear", align_corners=True)[0, :, 0].T)
+        sampled.append(F.grid_sample(fmap[None], grid, mode="bilinear", padding_mode="zeros",
+                                     align_corners=True)[0, :, 0].T)
     vis_t = torch.stack(vis)
     denom = delta + vis_t.sum(0)
     dist = (torch.stack(dists) * vis_t).sum(0) / denom

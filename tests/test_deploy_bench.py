@@ -42,14 +42,47 @@ def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
     from shared.bench import query_points
 
     pts = query_points(views, 3000)
+    band = _band_points(views, 200)
     field = DescriptorField(views)
     field.add_layer("f", maps)
-    s = field.evaluate(pts, layers=("f",))
-    d, v, f = baseline_fused_features(pts, views, [m.permute(2, 0, 1).contiguous() for m in maps])
-    assert v.sum() > 1000
-    assert torch.equal(s.valid, v)
-    assert float((s.dist - d).abs().max()) < 1e-4
+    maps_chw = [m.permute(2, 0, 1).contiguous() for m in maps]
+    for p in (pts, band):
+        s = field.evaluate(p, layers=("f",))
+        d, v, f = baseline_fused_features(p, views, maps_chw)
+        assert v.sum() > 0.3 * len(p)
+        assert torch.equal(s.valid, v)
+        assert float((s.dist - d).abs().max()) < 1e-4
+        assert float((s.layers["f"] - f).abs().max()) < 1e-4
+    # Both count a view through the half-pixel band around its image, where its map fades to zero padding.
+    one = DescriptorField(views[:1])
+    one.add_layer("f", maps[:1])
+    d, v, f = baseline_fused_features(band[:200], views[:1], maps_chw[:1])
+    s = one.evaluate(band[:200], layers=("f",))
+    assert v.float().mean() > 0.8 and torch.equal(s.valid, v)
     assert float((s.layers["f"] - f).abs().max()) < 1e-4
+
+
+def _band_points(views, per_view: int, seed: int = 0) -> torch.Tensor:
+    """Per view, points (per_view, 3) world metres on the observed depth of a border pixel, at pixel
+    coordinates in the half-pixel band outside the edge pixel centres (u ∈ (−0.5, 0) or (W−1, W−0.5),
+    likewise v); (K·per_view, 3) in view order."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for view in views:
+        h, w = view.depth_m.shape
+        rows, cols = np.nonzero(view.depth_m > 0)
+        border = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
+        pick = rng.choice(np.flatnonzero(border), per_view)
+        r, c = rows[pick].astype(float), cols[pick].astype(float)
+        off = rng.uniform(0.05, 0.45, per_view)
+        u = np.where(c == 0, c - off, np.where(c == w - 1, c + off, c))
+        v = np.where(r == 0, r - off, np.where(r == h - 1, r + off, r))
+        z = view.depth_m[rows[pick], cols[pick]]
+        k = view.intrinsics
+        cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], 1)
+        c2w = np.linalg.inv(view.world_to_camera)
+        out.append(cam @ c2w[:3, :3].T + c2w[:3, 3])
+    return torch.tensor(np.concatenate(out), dtype=torch.float32)
 
 
 def test_measure_reports_time_and_memory():
