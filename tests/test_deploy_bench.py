@@ -1,3 +1,4 @@
+import re
 import shlex
 from pathlib import Path
 
@@ -26,14 +27,59 @@ def test_compose_services_name_real_commands_and_configs():
         build_parser().parse_args(cmd[1:])  # the command line parses
 
 
-def test_makefile_and_ci_run_the_readme_commands():
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert "make test" in ci
+def _make_rules(text: str) -> dict[str, tuple[list[str], list[str]]]:
+    """Makefile target → (prerequisites, recipe lines in order, comments dropped). Variable assignments
+    (`:=`, `?=`, `=`) are not rules."""
+    rules, current = {}, None
+    for line in text.splitlines():
+        if line.startswith("\t"):
+            if current is not None and line.strip() and not line.strip().startswith("#"):
+                rules[current][1].append(line.strip())
+            continue
+        m = re.match(r"^([^\s#:=][^:=]*):(?![:=])(.*)$", line)
+        if m:
+            current = m.group(1).strip()
+            rules[current] = (m.group(2).split(), [])
+        elif line.strip() and not line.startswith("#"):
+            current = None
+    return rules
+
+
+def test_ci_runs_exactly_make_test():
+    lines = [ln.strip() for ln in (ROOT / ".ci" / "run").read_text().splitlines()]
+    commands = [ln for ln in lines if ln and not ln.startswith("#") and not re.match(r"(set|cd)\b", ln)]
+    assert commands == ["make test"]
+
+
+def test_make_test_runs_pytest_on_tests_after_installing():
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    prereqs, recipe = rules["test"]
+    assert "$(STAMP)" in prereqs  # creates and fills .venv first
+    assert len(recipe) == 1
+    tokens = shlex.split(recipe[0])
+    m = tokens.index("-m")
+    assert tokens[m - 1] == "$(PY)" and tokens[m + 1] == "pytest"
+    assert [t.rstrip("/") for t in tokens[m + 2:] if not t.startswith("-")] == ["tests"]
+
+
+def test_make_installs_the_cpu_torch_before_the_project():
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    _, recipe = rules["$(STAMP)"]
+    installs = [shlex.split(line) for line in recipe if "install" in line.split()]
+    torch_at = [i for i, t in enumerate(installs) if "torch==2.13.0" in t]
+    project_at = [i for i, t in enumerate(installs) if "-e" in t and t[t.index("-e") + 1].startswith(".")]
+    assert torch_at and project_at and torch_at[0] < project_at[0]
+    assert "$(STAMP)" in rules["demo"][0]
+
+
+def test_readme_opens_with_the_setup_commands():
     readme = (ROOT / "README.md").read_text()
-    assert readme.index("make demo") < 200 and readme.index("make test") < 300
-    make = (ROOT / "Makefile").read_text()
-    assert "torch==2.13.0" in make
-    assert shlex.split("make test")
+    first_block = re.search(r"^```\w*\n(.*?)^```", readme, re.S | re.M)
+    assert first_block and first_block.start() < readme.index("\n## ")  # before the first section
+    commands = [ln.split("#")[0].strip() for ln in first_block.group(1).splitlines()]
+    assert "make demo" in commands and "make test" in commands
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    assert {"demo", "test"} <= set(rules)
 
 
 def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
