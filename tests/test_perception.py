@@ -1,6 +1,7 @@
 """Perception backends: tiny random transformers models built from configs (no network), the weight-free
 backends, consistency across views and over time on simulated scenes, and real-data correspondence."""
 
+import importlib.util
 
 import numpy as np
 import pytest
@@ -106,17 +107,22 @@ def test_grounded_sam_missing_weights(tmp_path):
         make_mask_backend({"type": "grounded-sam", "grounding_dino": str(tmp_path), "sam": str(tmp_path)})
 
 
-def test_sam2_tracker_reports_what_it_needs(tmp_path):
+def test_sam2_tracker_reports_missing_weights(tmp_path):
     from shared.perception.tracking import Sam2Tracker
 
     with pytest.raises(FileNotFoundError, match="SAM2"):
         Sam2Tracker(str(tmp_path))
+
+
+def test_sam2_tracker_reports_missing_torchvision(tmp_path):
+    """Where torchvision is absent, a weights folder is not enough: the error names the missing package."""
+    if importlib.util.find_spec("torchvision") is not None:
+        pytest.skip("torchvision is installed: test_sam2_tracker_with_a_random_model runs the tracker instead")
+    from shared.perception.tracking import Sam2Tracker
+
     (tmp_path / "config.json").write_text("{}")
-    try:
-        import torchvision  # noqa: F401
-    except ImportError:
-        with pytest.raises(RuntimeError, match="torchvision"):
-            Sam2Tracker(str(tmp_path))
+    with pytest.raises(RuntimeError, match="torchvision"):
+        Sam2Tracker(str(tmp_path))
 
 
 def test_classical_features():
@@ -131,7 +137,6 @@ def test_classical_features():
 # -- consistency on simulated scenes -------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def sim_views():
-    pytest.importorskip("mujoco")
     from services.sim.tasks import apply_state, make_episode
     from services.sim.world import SimConfig, SimWorld
 
@@ -212,7 +217,6 @@ def test_sim_oracle_needs_segmentation(sim_views):
 
 
 def test_ids_stay_fixed_while_objects_move():
-    pytest.importorskip("mujoco")
     from services.sim.tasks import apply_state, make_episode
     from services.sim.world import SimConfig, SimWorld
     from shared.perception.tracking import IdTracker

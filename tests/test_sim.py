@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-mujoco = pytest.importorskip("mujoco")
+import mujoco  # a required dependency: a broken install fails here, it does not skip
 
 from services.arm.backends import SimWorldArm  # noqa: E402
 from services.arm.controller import ArmController  # noqa: E402

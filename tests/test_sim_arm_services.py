@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
+import mujoco  # noqa: F401  (a required dependency: a broken install fails here, it does not skip)
 
 from services.arm.service import ArmServiceConfig  # noqa: E402
 from services.arm.service import run as run_arm  # noqa: E402
