@@ -397,10 +397,17 @@ def test_half_pixel_border_band_matches_the_originals_grid_sample(rng):
     principal = [np.array([[v.intrinsics[0, 2], v.intrinsics[1, 2]]]) for v in views]
     near = np.concatenate([_points_at_pixels(v, c, np.array([2.0 ** -15])) for v, c in zip(views, principal)])
     pts = np.concatenate(groups + [near]).astype(np.float32)
-    feats = [rng.standard_normal((int(rng.integers(3, 6)), int(rng.integers(3, 6)), 5)).astype(np.float32)
-             for _ in views]
-    masks = [labels_to_probs(rng.integers(0, 3, v.depth_m.shape), 2) for v in views]
-    ref_d, ref_v, ref_l, uv, inside = grid_sample_reference(pts, views, {"feats": feats, "masks": masks})
+    # Layers coarser than the image (features), at its resolution (masks), over twice as fine, and a single
+    # row: the zero padding and the corner alignment hold at any resolution.
+    layers = {
+        "feats": [rng.standard_normal((int(rng.integers(3, 6)), int(rng.integers(3, 6)), 5)).astype(np.float32)
+                  for _ in views],
+        "masks": [labels_to_probs(rng.integers(0, 3, v.depth_m.shape), 2) for v in views],
+        "fine": [rng.standard_normal((2 * v.depth_m.shape[0] + 3, 2 * v.depth_m.shape[1] + 1, 2))
+                 .astype(np.float32) for v in views],
+        "row": [rng.standard_normal((1, 4, 3)).astype(np.float32) for _ in views],
+    }
+    ref_d, ref_v, ref_l, uv, inside = grid_sample_reference(pts, views, layers)
 
     # The construction holds: every point sits exactly at its intended pixel coordinates.
     start = 0
@@ -421,11 +428,22 @@ def test_half_pixel_border_band_matches_the_originals_grid_sample(rng):
     assert not ref_v[-len(views):].any()
 
     field = DescriptorField(views, chunk_points=101)  # several chunks, ragged last one
-    field.add_layer("feats", feats)
-    field.add_layer("masks", masks)
-    s = field.evaluate(pts, layers=("feats", "masks"))
+    for name, maps in layers.items():
+        field.add_layer(name, maps)
+    s = field.evaluate(pts, layers=tuple(layers))
     np.testing.assert_array_equal(s.valid.numpy(), ref_v.numpy())
     ok = ref_v.numpy()
     np.testing.assert_allclose(s.dist.numpy()[ok], ref_d.numpy()[ok], atol=1e-6)
-    for name in ("feats", "masks"):
+    for name in layers:
         np.testing.assert_allclose(s.layers[name].numpy(), ref_l[name].numpy(), atol=1e-5, err_msg=name)
+    # sample_in_view: the same zero-padded bilinear sample of one view's map wherever the point is inside it.
+    in_front = torch.as_tensor(pts[:, 2] >= 1e-4)  # every camera sits at z = 0 looking along +z
+    for i, view in enumerate(views):
+        h, w = view.depth_m.shape
+        grid = torch.stack([uv[i, :, 0] / (w - 1) * 2 - 1, uv[i, :, 1] / (h - 1) * 2 - 1], -1)[None, None]
+        fmap = torch.as_tensor(layers["fine"][i]).permute(2, 0, 1)[None]
+        want = F.grid_sample(fmap, grid, mode="bilinear", padding_mode="zeros", align_corners=True)[0, :, 0].T
+        got = field.sample_in_view("fine", pts, np.full(len(pts), i))
+        seen = inside[i] & in_front
+        np.testing.assert_allclose(got[seen].numpy(), want[seen].numpy(), atol=1e-5)
+        assert bool((got[~seen] == 0).all())

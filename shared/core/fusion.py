@@ -77,9 +77,11 @@ class FieldSample:
 
 @dataclass
 class _Layer:
-    table: torch.Tensor  # (Σ (h_k+2)·(w_k+2), C), channel-last, each view's map inside a border of zeros
-    offsets: torch.Tensor  # (K,) first row of each view's padded map
-    sizes: torch.Tensor  # (K, 2) float (h_k, w_k), the map without its border
+    table: torch.Tensor  # (Σ (h_k+2b_k)·(w_k+2b_k), C), channel-last, each view's map inside b_k cells of zeros
+    offsets: torch.Tensor  # (K, 1) long, first row of each view's bordered map
+    half: torch.Tensor  # (K, 2) float ((h_k − 1)/2, (w_k − 1)/2): grid_sample's un-normalisation factors
+    border: torch.Tensor  # (K, 1) float b_k
+    stride: torch.Tensor  # (K, 1) long w_k + 2b_k, rows of the bordered map
 
 
 class DescriptorField:
@@ -119,6 +121,8 @@ class DescriptorField:
         sizes = [h * w for h, w in hw]
         self._depth_offsets = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.long, device=dev)
         self._img_w_long = torch.tensor([w for _, w in hw], dtype=torch.long, device=dev)
+        # row·W + col is an exact float32 integer while a view has at most 2^24 pixels: one index op fewer.
+        self._flat_in_float = max(sizes) <= 2 ** 24
         self._depth_flat = torch.from_numpy(
             np.concatenate([np.asarray(v.depth_m, dtype=np.float32).reshape(-1) for v in views])).to(dev)
         self._layers: dict[str, _Layer] = {}
@@ -143,17 +147,26 @@ class DescriptorField:
                 raise ValueError(f"layer {name}, view {i}: {c} channels, view 0 has {channels}")
             if h < 1 or w < 1:
                 raise ValueError(f"layer {name}, view {i}: empty map")
+            # Each map sits inside a border of b zero cells: bilinear taps that fall off the map read 0, which
+            # is grid_sample's zero padding, without a per-tap bounds test. A point inside the image lies at most
+            # half an image pixel, s/2 map cells, off the map (s map cells per image pixel), so b > s/2 keeps both
+            # taps of every such point in the bordered map (b = 1 unless the map is finer than half the image).
+            img_h, img_w = self.views[i].depth_m.shape
+            scale = max((h - 1) / (img_h - 1), (w - 1) / (img_w - 1))
+            b = 1 + int(scale / 2 + 0.01)
             tensors.append(t)
             offsets.append(start)
-            sizes.append((h, w))
-            start += (h + 2) * (w + 2)
-        # Each map sits inside a one-cell border of zeros: bilinear taps that fall off the map read 0, which is
-        # grid_sample's zero padding, without a per-tap bounds test.
+            sizes.append((h, w, b))
+            start += (h + 2 * b) * (w + 2 * b)
         table = torch.zeros(start, channels, dtype=dtype, device=self.device)
-        for t, off, (h, w) in zip(tensors, offsets, sizes):
-            table[off:off + (h + 2) * (w + 2)].view(h + 2, w + 2, channels)[1:-1, 1:-1] = t
-        self._layers[name] = _Layer(table, torch.tensor(offsets, dtype=torch.long, device=self.device),
-                                    torch.tensor(sizes, dtype=torch.float32, device=self.device))
+        for t, off, (h, w, b) in zip(tensors, offsets, sizes):
+            table[off:off + (h + 2 * b) * (w + 2 * b)].view(h + 2 * b, w + 2 * b, channels)[b:b + h, b:b + w] = t
+        dev = self.device
+        self._layers[name] = _Layer(
+            table, torch.tensor(offsets, dtype=torch.long, device=dev)[:, None],
+            torch.tensor([((h - 1) / 2, (w - 1) / 2) for h, w, _ in sizes], dtype=torch.float32, device=dev),
+            torch.tensor([[b] for _, _, b in sizes], dtype=torch.float32, device=dev),
+            torch.tensor([[w + 2 * b] for _, w, b in sizes], dtype=torch.long, device=dev))
 
     @property
     def layer_names(self) -> list[str]:
@@ -165,8 +178,9 @@ class DescriptorField:
     # -- evaluation ---------------------------------------------------------------------------------------
     def _project(self, pts: torch.Tensor):
         """pts (n, 3) world metres → camera z (K, n) metres; the grid gx, gy (K, n) = u/(W−1)·2−1,
-        v/(H−1)·2−1 (−1 and 1 at the corner pixels' centres; 0 where outside); the in-image mask (K, n);
-        the flat index (K, n) of the nearest depth pixel (0 where outside)."""
+        v/(H−1)·2−1 (−1 and 1 at the corner pixels' centres; meaningful only where inside, see
+        `_grid_inside`); the in-image mask (K, n); the flat index (K, n) of the nearest depth pixel (0 where
+        outside)."""
         cam = torch.einsum("kij,nj->kni", self._rot, pts) + self._trans[:, None, :]
         z = cam[..., 2]
         in_front = z >= 1e-4
@@ -179,21 +193,30 @@ class DescriptorField:
         # The original's grid, then grid_sample's un-normalisation and nearest rounding (half to even), op for
         # op in float32: whether a point at exactly half a pixel off the image is kept depends on the rounding
         # error of that round trip, so it is reproduced rather than simplified to round(u).
-        hh1 = self._img_hw_m1[:, 0, None]
-        ww1 = self._img_hw_m1[:, 1, None]
         if self._grid_by_reciprocal:
             gx = u * self._img_hw_inv[:, 1, None] * 2 - 1
             gy = v * self._img_hw_inv[:, 0, None] * 2 - 1
         else:
-            gx = u / ww1 * 2 - 1
-            gy = v / hh1 * 2 - 1
-        col = torch.round((gx + 1) * self._img_hw_half[:, 1, None])
-        row = torch.round((gy + 1) * self._img_hw_half[:, 0, None])
-        inside = in_front & (col >= 0) & (col <= ww1) & (row >= 0) & (row <= hh1)
-        zero = torch.zeros_like(u)
-        idx = (self._depth_offsets[:, None] + torch.where(inside, row, zero).long() * self._img_w_long[:, None]
-               + torch.where(inside, col, zero).long())
-        return z, torch.where(inside, gx, zero), torch.where(inside, gy, zero), inside, idx
+            gx = u / self._img_hw_m1[:, 1, None] * 2 - 1
+            gy = v / self._img_hw_m1[:, 0, None] * 2 - 1
+        half_w = self._img_hw_half[:, 1, None]
+        half_h = self._img_hw_half[:, 0, None]
+        col = torch.round((gx + 1) * half_w)
+        row = torch.round((gy + 1) * half_h)
+        # 0 ≤ col ≤ W − 1 as |col − (W−1)/2| ≤ (W−1)/2: exact for these integers, and false for NaN.
+        inside = in_front & ((col - half_w).abs() <= half_w) & ((row - half_h).abs() <= half_h)
+        if self._flat_in_float:
+            flat = torch.where(inside, row * self._img_hw[:, 1, None] + col, 0.0).long()
+        else:
+            flat = (torch.where(inside, row, 0.0).long() * self._img_w_long[:, None]
+                    + torch.where(inside, col, 0.0).long())
+        return z, gx, gy, inside, flat + self._depth_offsets[:, None]
+
+    @staticmethod
+    def _grid_inside(gx, gy, inside):
+        """The grid (K, n) with points outside the image moved to its centre: their layer taps, weighted 0,
+        must still index the tables."""
+        return torch.where(inside, gx, 0.0), torch.where(inside, gy, 0.0)
 
     def _chunk(self, pts: torch.Tensor, layers: Sequence[str], want_details: bool):
         z, gx, gy, inside, idx = self._project(pts)
@@ -213,6 +236,7 @@ class DescriptorField:
         if layers:
             w = torch.exp(torch.clamp(self.mu - d.abs(), max=0.0) / self.mu)
             coef = torch.where(vis, w, torch.zeros_like(w)) / denom  # (K, n)
+            gx, gy = self._grid_inside(gx, gy, inside)
             for name in layers:
                 out[name] = self._sample_layer(self._layers[name], gx, gy, coef)
         return dist, valid, out, details
@@ -220,23 +244,20 @@ class DescriptorField:
     def _sample_layer(self, layer: _Layer, gx, gy, coef) -> torch.Tensor:
         """Bilinear samples of `layer` on the grid gx, gy (K, n) (see `_project`), weighted per view by
         coef (K, n) and summed over views: (n, C). Like grid_sample(align_corners=True, padding_mode="zeros")."""
-        mh = layer.sizes[:, 0, None]
-        mw = layer.sizes[:, 1, None]
-        # Map coordinates as grid_sample un-normalises them, shifted by one into the zero-bordered map. Within
-        # the border nothing changes; beyond it (maps over twice the image's resolution) both taps read zeros.
-        x = torch.minimum(((gx + 1) * ((mw - 1) / 2) + 1).clamp(min=0), mw + 1)
-        y = torch.minimum(((gy + 1) * ((mh - 1) / 2) + 1).clamp(min=0), mh + 1)
-        # x0 ≤ w keeps the right neighbour inside the bordered map at its far edge (where fx = 1).
-        x0 = torch.minimum(torch.floor(x), mw)
-        y0 = torch.minimum(torch.floor(y), mh)
+        # Map coordinates as grid_sample un-normalises them, shifted by the border into the bordered map.
+        x = (gx + 1) * layer.half[:, 1, None] + layer.border
+        y = (gy + 1) * layer.half[:, 0, None] + layer.border
+        x0 = torch.floor(x)
+        y0 = torch.floor(y)
         fx = x - x0
         fy = y - y0
-        row = mw.long() + 2
-        i00 = layer.offsets[:, None] + y0.long() * row + x0.long()
+        row = layer.stride
+        i00 = layer.offsets + y0.long() * row + x0.long()
         idx = torch.stack([i00, i00 + 1, i00 + row, i00 + row + 1], dim=-1)  # (K, n, 4)
         ax = fx * coef
         bx = coef - ax
-        wts = torch.stack([bx * (1 - fy), ax * (1 - fy), bx * fy, ax * fy], dim=-1)
+        ry = 1 - fy
+        wts = torch.stack([bx * ry, ax * ry, bx * fy, ax * fy], dim=-1)
         n = gx.shape[1]
         idx = idx.transpose(0, 1).reshape(n, -1)
         wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
@@ -319,6 +340,7 @@ class DescriptorField:
         step = max(1, self.chunk_points)
         for s in range(0, pts.shape[0], step):
             _, gx, gy, inside, _ = self._project(pts[s:s + step])
+            gx, gy = self._grid_inside(gx, gy, inside)
             coef = F.one_hot(views[s:s + step], self.num_views).T.to(gx.dtype) * inside.to(gx.dtype)
             out[s:s + step] = self._sample_layer(layer, gx, gy, coef)
         return out
