@@ -1,3 +1,4 @@
+import re
 import shlex
 from pathlib import Path
 
@@ -26,14 +27,59 @@ def test_compose_services_name_real_commands_and_configs():
         build_parser().parse_args(cmd[1:])  # the command line parses
 
 
-def test_makefile_and_ci_run_the_readme_commands():
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert "make test" in ci
+def _make_rules(text: str) -> dict[str, tuple[list[str], list[str]]]:
+    """Makefile target → (prerequisites, recipe lines in order, comments dropped). Variable assignments
+    (`:=`, `?=`, `=`) are not rules."""
+    rules, current = {}, None
+    for line in text.splitlines():
+        if line.startswith("\t"):
+            if current is not None and line.strip() and not line.strip().startswith("#"):
+                rules[current][1].append(line.strip())
+            continue
+        m = re.match(r"^([^\s#:=][^:=]*):(?![:=])(.*)$", line)
+        if m:
+            current = m.group(1).strip()
+            rules[current] = (m.group(2).split(), [])
+        elif line.strip() and not line.startswith("#"):
+            current = None
+    return rules
+
+
+def test_ci_runs_exactly_make_test():
+    lines = [ln.strip() for ln in (ROOT / ".ci" / "run").read_text().splitlines()]
+    commands = [ln for ln in lines if ln and not ln.startswith("#") and not re.match(r"(set|cd)\b", ln)]
+    assert commands == ["make test"]
+
+
+def test_make_test_runs_pytest_on_tests_after_installing():
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    prereqs, recipe = rules["test"]
+    assert "$(STAMP)" in prereqs  # creates and fills .venv first
+    assert len(recipe) == 1
+    tokens = shlex.split(recipe[0])
+    m = tokens.index("-m")
+    assert tokens[m - 1] == "$(PY)" and tokens[m + 1] == "pytest"
+    assert [t.rstrip("/") for t in tokens[m + 2:] if not t.startswith("-")] == ["tests"]
+
+
+def test_make_installs_the_cpu_torch_before_the_project():
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    _, recipe = rules["$(STAMP)"]
+    installs = [shlex.split(line) for line in recipe if "install" in line.split()]
+    torch_at = [i for i, t in enumerate(installs) if "torch==2.13.0" in t]
+    project_at = [i for i, t in enumerate(installs) if "-e" in t and t[t.index("-e") + 1].startswith(".")]
+    assert torch_at and project_at and torch_at[0] < project_at[0]
+    assert "$(STAMP)" in rules["demo"][0]
+
+
+def test_readme_opens_with_the_setup_commands():
     readme = (ROOT / "README.md").read_text()
-    assert readme.index("make demo") < 200 and readme.index("make test") < 300
-    make = (ROOT / "Makefile").read_text()
-    assert "torch==2.13.0" in make
-    assert shlex.split("make test")
+    first_block = re.search(r"^```\w*\n(.*?)^```", readme, re.S | re.M)
+    assert first_block and first_block.start() < readme.index("\n## ")  # before the first section
+    commands = [ln.split("#")[0].strip() for ln in first_block.group(1).splitlines()]
+    assert "make demo" in commands and "make test" in commands
+    rules = _make_rules((ROOT / "Makefile").read_text())
+    assert {"demo", "test"} <= set(rules)
 
 
 def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
@@ -42,14 +88,47 @@ def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
     from shared.bench import query_points
 
     pts = query_points(views, 3000)
+    band = _band_points(views, 200)
     field = DescriptorField(views)
     field.add_layer("f", maps)
-    s = field.evaluate(pts, layers=("f",))
-    d, v, f = baseline_fused_features(pts, views, [m.permute(2, 0, 1).contiguous() for m in maps])
-    assert v.sum() > 1000
-    assert torch.equal(s.valid, v)
-    assert float((s.dist - d).abs().max()) < 1e-4
+    maps_chw = [m.permute(2, 0, 1).contiguous() for m in maps]
+    for p in (pts, band):
+        s = field.evaluate(p, layers=("f",))
+        d, v, f = baseline_fused_features(p, views, maps_chw)
+        assert v.sum() > 0.3 * len(p)
+        assert torch.equal(s.valid, v)
+        assert float((s.dist - d).abs().max()) < 1e-4
+        assert float((s.layers["f"] - f).abs().max()) < 1e-4
+    # Both count a view through the half-pixel band around its image, where its map fades to zero padding.
+    one = DescriptorField(views[:1])
+    one.add_layer("f", maps[:1])
+    d, v, f = baseline_fused_features(band[:200], views[:1], maps_chw[:1])
+    s = one.evaluate(band[:200], layers=("f",))
+    assert v.float().mean() > 0.8 and torch.equal(s.valid, v)
     assert float((s.layers["f"] - f).abs().max()) < 1e-4
+
+
+def _band_points(views, per_view: int, seed: int = 0) -> torch.Tensor:
+    """Per view, points (per_view, 3) world metres on the observed depth of a border pixel, at pixel
+    coordinates in the half-pixel band outside the edge pixel centres (u ∈ (−0.5, 0) or (W−1, W−0.5),
+    likewise v); (K·per_view, 3) in view order."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for view in views:
+        h, w = view.depth_m.shape
+        rows, cols = np.nonzero(view.depth_m > 0)
+        border = (rows == 0) | (rows == h - 1) | (cols == 0) | (cols == w - 1)
+        pick = rng.choice(np.flatnonzero(border), per_view)
+        r, c = rows[pick].astype(float), cols[pick].astype(float)
+        off = rng.uniform(0.05, 0.45, per_view)
+        u = np.where(c == 0, c - off, np.where(c == w - 1, c + off, c))
+        v = np.where(r == 0, r - off, np.where(r == h - 1, r + off, r))
+        z = view.depth_m[rows[pick], cols[pick]]
+        k = view.intrinsics
+        cam = np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], 1)
+        c2w = np.linalg.inv(view.world_to_camera)
+        out.append(cam @ c2w[:3, :3].T + c2w[:3, 3])
+    return torch.tensor(np.concatenate(out), dtype=torch.float32)
 
 
 def test_measure_reports_time_and_memory():
