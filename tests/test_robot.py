@@ -88,3 +88,41 @@ def test_ik_reports_unreachable_targets(kin):
     assert not res.success and "not reached" in res.message and res.position_error_m > 0.4
     with pytest.raises(ValueError):
         kin.ik(np.full((4, 4), np.nan), HOME)
+
+
+def test_unwrapping_keeps_the_turns_of_continuous_joints_only():
+    from shared.robot.angles import CONTINUOUS, JointUnwrapper, hardware_offsets, nearest_turn
+
+    assert CONTINUOUS.tolist() == [True, False, True, False, True, False, True]
+    u = JointUnwrapper()
+    deg = np.array([179.0, 340.0, 0.0, 200.0, 359.0, 20.0, 90.0])  # as Kortex reports: 0…360
+    q = u.update(np.radians(deg))
+    assert q[0] == pytest.approx(np.radians(179)) and q[1] == pytest.approx(np.radians(-20))
+    assert q[3] == pytest.approx(np.radians(-160)) and q[4] == pytest.approx(np.radians(-1))
+    deg[0], deg[4] = 181.0, 1.0  # joint 1 through ±π, joint 5 through 0/360
+    q2 = u.update(np.radians(deg))
+    assert q2[0] == pytest.approx(np.radians(181)) and q2[4] == pytest.approx(np.radians(1))
+    for _ in range(3):  # a whole turn in small steps is a whole turn
+        deg[0] = (deg[0] + 120.0) % 360.0
+        q3 = u.update(np.radians(deg))
+    assert q3[0] == pytest.approx(np.radians(181 + 360))
+    # The same configuration without an extra turn; a trajectory's hardware start in ±π.
+    ref = np.array([3.1, 0.3, 0, 0, 0, 0, 0])
+    goal = ref + np.array([-2 * np.pi + 0.1, 0, 4 * np.pi, 0, 0, 0, 0])
+    assert nearest_turn(goal, ref) == pytest.approx(ref + np.array([0.1, 0, 0, 0, 0, 0, 0]))
+    off = hardware_offsets(np.array([3.3, 0.3, -7.0, 0, 0, 0, 0]))
+    assert off == pytest.approx([2 * np.pi, 0, -2 * np.pi, 0, 0, 0, 0])
+
+
+def test_resampling_at_1_ms_keeps_the_checked_path_and_its_limits():
+    from shared.robot.trajectory import joint_move, resample
+
+    v = np.array(gen3.VELOCITY_LIMITS_RAD_S)
+    traj = joint_move(np.zeros(7), np.array([1.0, 0.5, 0, 0, 0, 0, -0.3]), v, np.full(7, 2.8))
+    t, q, dq, ddq = resample(traj, 0.001)
+    assert t[0] == 0 and np.allclose(np.diff(t), 0.001) and t[-1] == pytest.approx(traj.duration_s)
+    assert q[0] == pytest.approx(traj.q_rad[0]) and q[-1] == pytest.approx(traj.q_rad[-1])
+    linear = np.array([traj.sample(x) for x in t])
+    assert np.abs(q - linear).max() < 1e-4  # on the path the safety layer checked
+    assert (np.abs(dq) <= v * 1.01).all() and (np.abs(ddq) <= 2.8 * 1.1).all()
+    assert np.abs(np.diff(q, axis=0) / 0.001 - dq[:-1]).max() < 0.01  # velocities match the positions

@@ -133,3 +133,43 @@ def cartesian_line(kin, q0, goal: np.ndarray, v_max=None, a_max=None, dt_s: floa
         q = res.q
         path.append(q)
     return retime_path(np.array(path), v_max, a_max, dt_s, speed_scale)
+
+
+def resample(traj: JointTrajectory, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The trajectory on a uniform grid of `dt_s` from 0, for hardware that plays samples at a fixed period
+    (Kortex pre-computed trajectories: 1 ms). A cubic Hermite curve through the samples, with central-
+    difference velocities and rest at both ends (the trajectories here go from rest to rest), so velocity is
+    continuous where linear interpolation would step it every sample period.
+
+    Returns times (N,) s, positions (N, 7) rad, velocities (N, 7) rad/s, accelerations (N, 7) rad/s². The
+    last grid time is the first multiple of dt_s at or after the end; the curve holds the last sample there.
+    """
+    t = np.asarray(traj.times_s, dtype=float) - float(traj.times_s[0])
+    q = np.asarray(traj.q_rad, dtype=float)
+    n = int(np.ceil(t[-1] / dt_s - 1e-9)) + 1 if len(t) > 1 else 1
+    grid = np.arange(n) * dt_s
+    if len(t) < 2:
+        return grid, np.repeat(q[:1], n, axis=0), np.zeros((n, q.shape[1])), np.zeros((n, q.shape[1]))
+    m = np.zeros_like(q)
+    m[1:-1] = (q[2:] - q[:-2]) / (t[2:] - t[:-2])[:, None]
+    i = np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 2)
+    h = (t[i + 1] - t[i])[:, None]
+    s = np.clip((grid[:, None] - t[i][:, None]) / h, 0.0, 1.0)
+    q0, q1, m0, m1 = q[i], q[i + 1], m[i] * h, m[i + 1] * h
+    s2, s3 = s * s, s * s * s
+    pos = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * m1
+    vel = ((6 * s2 - 6 * s) * q0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * q1 + (3 * s2 - 2 * s) * m1) / h
+    acc = ((12 * s - 6) * q0 + (6 * s - 4) * m0 + (-12 * s + 6) * q1 + (6 * s - 2) * m1) / h ** 2
+    beyond = grid >= t[-1]
+    pos[beyond], vel[beyond], acc[beyond] = q[-1], 0.0, 0.0
+    return grid, pos, vel, acc
+
+
+def velocity_at(traj: JointTrajectory, t_s: float) -> np.ndarray:
+    """(7,) rad/s: the slope of the sample interval that contains t_s (0 outside the trajectory)."""
+    times = traj.times_s
+    if len(times) < 2 or t_s < times[0] or t_s >= times[-1]:
+        return np.zeros(traj.q_rad.shape[1])
+    i = int(np.searchsorted(times, t_s, side="right")) - 1
+    i = min(max(i, 0), len(times) - 2)
+    return (traj.q_rad[i + 1] - traj.q_rad[i]) / (times[i + 1] - times[i])
