@@ -1,5 +1,10 @@
 """Arm backends: where joint targets go. `sim` drives the MuJoCo world (in process, or through the sim
-service's keys over Zenoh); `kortex` drives a real Gen3 through Kinova's kortex_api (imported lazily)."""
+service's keys over Zenoh); `kortex` drives a real Gen3 through Kinova's kortex_api (services/arm/kortex.py,
+the SDK imported lazily).
+
+Joint angles are the project's unwrapped radians (shared/robot/angles.py): a backend whose hardware reports
+angles modulo a turn unwraps them before they leave `read`, and converts back when it sends.
+"""
 
 from __future__ import annotations
 
@@ -9,21 +14,57 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.robot.trajectory import JointTrajectory
+
 
 @dataclass
 class MeasuredState:
-    """q_rad (7,) rad, dq_rad_s (7,) rad/s, gripper_opening_m (m, NaN when unknown), t_s: when it was
-    measured, on the backend's monotonic clock (seconds)."""
+    """q_rad (7,) rad (unwrapped), dq_rad_s (7,) rad/s, gripper_opening_m (m, NaN when unknown or when no
+    gripper is attached), t_s: when it was measured, on the backend's monotonic clock (seconds).
+
+    `fault`: set by a backend that saw an implausible sample since the previous read (the state is not to be
+    believed). `arm_fault`: what the arm itself reports as a fault or a hardware e-stop ("" when none), while
+    it lasts. `age_s`: how old the reading was when `read` returned it (s; 0 when the backend cannot tell)."""
 
     q_rad: np.ndarray
     dq_rad_s: np.ndarray
     gripper_opening_m: float
     t_s: float
-    fault: str = ""  # set by a backend that saw an implausible sample since the previous read
+    fault: str = ""
+    arm_fault: str = ""
+    age_s: float = 0.0
+
+
+@dataclass
+class TrajectoryRequest:
+    """A trajectory the controller already checked whole, for a backend that executes it itself.
+
+    `trajectory`: times (T,) s from 0 and q (T, 7) unwrapped rad, starting at the measured configuration.
+    `velocity_cap_rad_s` (7,): the commanded velocity scale × the safety layer's velocity limits; nothing the
+    backend commands may exceed it. `period_s`: how often the backend must call `poll`."""
+
+    trajectory: JointTrajectory
+    velocity_cap_rad_s: np.ndarray
+    period_s: float = 0.01
+
+
+@dataclass
+class TrajectoryOutcome:
+    completed: bool
+    reason: str
+    ticks: int
 
 
 class ArmBackend(abc.ABC):
-    """Interface. `advance(dt_s)` lets time pass: physics steps in simulation, a sleep on hardware."""
+    """Interface. `advance(dt_s)` lets time pass: physics steps in simulation, a sleep on hardware.
+
+    Position-streaming backends (the simulator) take one checked target per control tick through
+    `send_joint_target`. A backend that can execute a whole checked trajectory on the hardware, with a stop
+    the hardware guarantees at its end, sets `executes_trajectories` and implements `execute_trajectory`; the
+    controller then hands it every trajectory after its own checks instead of streaming it.
+    """
+
+    executes_trajectories = False
 
     @abc.abstractmethod
     def read(self) -> MeasuredState:
@@ -42,6 +83,27 @@ class ArmBackend(abc.ABC):
         controlled backends hold it, backends with a native stop use that instead."""
         if q_rad is not None:
             self.send_joint_target(q_rad)
+
+    def execute_trajectory(self, request: TrajectoryRequest, poll) -> TrajectoryOutcome:
+        """Execute `request.trajectory` (already checked) and return when the arm has stopped at its end or
+        was stopped. `poll(t_s)` must be called at least every `request.period_s` from the calling thread;
+        t_s is how far into the trajectory the hardware is (s), None before it started; a returned string
+        aborts the motion with that reason. Whatever happens, including an exception, the arm is left
+        stopped."""
+        raise NotImplementedError(f"{type(self).__name__} does not execute trajectories itself")
+
+    def halt(self) -> None:
+        """Stop now, without a target (after a failure, when nothing checked is at hand)."""
+        self.hold(None)
+
+    def emergency_stop(self, reason: str) -> None:
+        """The e-stop was engaged: stop with the hardware's own emergency stop where there is one. Called in
+        the thread that engaged it (a bus callback, the operator channel, the control loop), so it must be
+        quick and must not raise. Backends without one rely on the controller holding at its next tick."""
+
+    def clear_faults(self) -> None:
+        """The operator cleared the e-stop: clear the hardware's fault / emergency-stop state where there is
+        one. Raises when the hardware still reports a fault (the e-stop then stays engaged)."""
 
     def advance(self, dt_s: float) -> None:
         time.sleep(dt_s)
@@ -73,82 +135,10 @@ class SimWorldArm(ArmBackend):
         self.world.step(dt_s)
 
 
-class KortexArm(ArmBackend):
-    """A real Gen3 over Kinova's Kortex API (TCP port 10000): joint targets are tracked with joint speed
-    commands (proportional on the position error, within the velocity limits); the gripper takes position
-    commands. Needs the `kortex_api` wheel from Kinova's releases."""
+def _kortex(**spec):
+    from services.arm.kortex import KortexArm  # the vendor SDK is imported there, lazily
 
-    def __init__(self, ip: str = "192.168.1.10", username: str = "admin", password: str = "admin",
-                 gain_per_s: float = 4.0, port: int = 10000):
-        try:
-            from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
-            from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
-            from kortex_api.autogen.messages import Base_pb2, Session_pb2
-            from kortex_api.RouterClient import RouterClient
-            from kortex_api.SessionManager import SessionManager
-            from kortex_api.TCPTransport import TCPTransport
-        except ImportError as exc:
-            raise RuntimeError("the kortex backend needs Kinova's kortex_api package (pip install the "
-                               "kortex_api-*.whl from github.com/Kinovarobotics/kortex releases)") from exc
-        from shared.robot.description import GRIPPER_STROKE_M, VELOCITY_LIMITS_RAD_S
-
-        self._stroke_m = GRIPPER_STROKE_M
-
-        self._base_pb2 = Base_pb2
-        self.transport = TCPTransport()
-        self.router = RouterClient(self.transport, lambda exc: None)
-        self.transport.connect(ip, port)
-        info = Session_pb2.CreateSessionInfo()
-        info.username, info.password = username, password
-        info.session_inactivity_timeout = 60000
-        info.connection_inactivity_timeout = 2000
-        self.session = SessionManager(self.router)
-        self.session.CreateSession(info)
-        self.base = BaseClient(self.router)
-        self.cyclic = BaseCyclicClient(self.router)
-        self.gain = gain_per_s
-        self.vmax = np.asarray(VELOCITY_LIMITS_RAD_S)
-        self._target: np.ndarray | None = None
-
-    def read(self) -> MeasuredState:
-        fb = self.cyclic.RefreshFeedback()
-        q = np.radians([a.position for a in fb.actuators])
-        dq = np.radians([a.velocity for a in fb.actuators])
-        q = (q + np.pi) % (2 * np.pi) - np.pi  # Kortex reports 0…360°
-        motors = fb.interconnect.gripper_feedback.motor
-        grip = float(self._stroke_m * (1 - motors[0].position / 100.0)) if motors else float("nan")
-        return MeasuredState(q, dq, grip, time.monotonic())
-
-    def send_joint_target(self, q_rad) -> None:
-        self._target = np.asarray(q_rad, float)
-        q = self.read().q_rad
-        err = (self._target - q + np.pi) % (2 * np.pi) - np.pi
-        speeds = np.clip(self.gain * err, -self.vmax, self.vmax)
-        cmd = self._base_pb2.JointSpeeds()
-        for i, s in enumerate(speeds):
-            js = cmd.joint_speeds.add()
-            js.joint_identifier = i
-            js.value = float(np.degrees(s))
-            js.duration = 0
-        self.base.SendJointSpeedsCommand(cmd)
-
-    def send_gripper(self, opening_m: float) -> None:
-        cmd = self._base_pb2.GripperCommand()
-        cmd.mode = self._base_pb2.GRIPPER_POSITION
-        finger = cmd.gripper.finger.add()
-        finger.finger_identifier = 1
-        finger.value = float(np.clip(1.0 - opening_m / self._stroke_m, 0.0, 1.0))
-        self.base.SendGripperCommand(cmd)
-
-    def hold(self, q_rad=None) -> None:
-        self.base.Stop()  # the firmware decelerates and holds; no target needed
-
-    def close(self) -> None:
-        try:
-            self.base.Stop()
-            self.session.CloseSession()
-        finally:
-            self.transport.disconnect()
+    return KortexArm(**spec)
 
 
-BACKENDS = {"kortex": KortexArm}
+BACKENDS = {"kortex": _kortex}

@@ -5,8 +5,15 @@ configuration, checked whole (every sample, the lines between samples, per-tick 
 before the first target is sent, then streamed one control tick at a time. At every tick the e-stop, the
 watchdog (a stalled control loop) and the measured state (`StateMonitor`: jumps beyond the velocity limits,
 straying from the command) are checked. Holds and stops send only configurations that passed the same checks.
+A backend that executes trajectories on the hardware itself (Kortex) gets the checked trajectory whole and
+calls back every control period for the same checks, plus one on how far the arm is from its plan.
+Any exception during a motion stops the arm before it propagates.
+
+The e-stop reaches the backend's own emergency stop from the thread that engages it, not at the next tick;
+a fault or e-stop the arm reports latches the project's e-stop; the operator's clear clears the arm's faults.
 Poses are TCP poses in the world frame here; the arm service converts from the arm base frame (Kinova's
-convention) through `ArmMount`, the one place that knows where the arm stands.
+convention) through `ArmMount`, the one place that knows where the arm stands. Joint angles are unwrapped
+(shared/robot/angles.py), so a plan through ±π on a continuous joint is a short motion, not a turn.
 """
 
 from __future__ import annotations
@@ -18,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.arm.backends import ArmBackend, MeasuredState
+from services.arm.backends import ArmBackend, MeasuredState, TrajectoryRequest
 from shared.robot import description as gen3
+from shared.robot.angles import nearest_turn
 from shared.robot.primitives import Segment
 from shared.robot.safety import EStop, SafetyError, SafetyLimits, SafetyMonitor, StateFault, StateMonitor, Watchdog
 from shared.robot.trajectory import JointTrajectory, PlanningError, cartesian_line, joint_move
@@ -56,6 +64,9 @@ class ArmController:
         self.moving = False
         self._state_t: float | None = None  # the backend time of the newest reading
         self._state_fresh_at = self.clock()  # when (controller clock) a new reading last arrived
+        self.arm_fault = ""  # the fault the arm itself reports, while it lasts
+        # First listener: the hardware's emergency stop runs before anything else hears of the e-stop.
+        self.estop.listeners.insert(0, self._on_estop)
 
     # -- measured state -------------------------------------------------------------------------------------
     def measure(self) -> MeasuredState:
@@ -65,6 +76,7 @@ class ArmController:
             s = self.backend.read()
             if s.t_s != self._state_t:
                 self._state_t, self._state_fresh_at = s.t_s, self.clock()
+            self._note_arm_fault(s.arm_fault)
             try:
                 if s.fault:
                     raise StateFault(s.fault)
@@ -78,6 +90,15 @@ class ArmController:
                     log.error("arm state fault: %s", exc)
                     self.estop.engage(f"state fault: {exc}", "state monitor")
             return s
+
+    def _note_arm_fault(self, fault: str) -> None:
+        """A fault or hardware e-stop the arm reports latches the e-stop once, when it appears. The state is
+        still believed (the arm says what is wrong, it does not contradict itself)."""
+        if fault and not self.arm_fault:
+            log.error("the arm reports a fault: %s", fault)
+            if not self.estop.engaged:
+                self.estop.engage(f"the arm reports: {fault}", "arm")
+        self.arm_fault = fault
 
     def _trusted_state(self) -> MeasuredState:
         s = self.measure()
@@ -93,7 +114,7 @@ class ArmController:
         self.safety.check_configuration(q_goal)
         q = self._trusted_state().q_rad
         traj = joint_move(q, q_goal, self.safety.velocity_limits, self._acc(), speed_scale=speed_scale)
-        return self.execute(traj, interrupt, on_tick)
+        return self.execute(traj, interrupt, on_tick, speed_scale)
 
     def move_tcp(self, pose_world, speed_scale: float = 1.0, interrupt=None, on_tick=None) -> ExecutionReport:
         """The TCP to pose_world (4, 4, world frame): a straight line when one exists, else a joint move to
@@ -108,8 +129,9 @@ class ArmController:
             res = self.kin.ik(pose_world, q)
             if not res.success:
                 raise PlanningError(f"pose unreachable: {res.message}") from None
-            traj = joint_move(q, res.q, v, a, speed_scale=speed_scale)
-        return self.execute(traj, interrupt, on_tick)
+            # The same pose without an extra turn of a continuous joint.
+            traj = joint_move(q, nearest_turn(res.q, q), v, a, speed_scale=speed_scale)
+        return self.execute(traj, interrupt, on_tick, speed_scale)
 
     def _acc(self) -> np.ndarray:
         return np.full(7, self.limits.acceleration_rad_s2)
@@ -120,13 +142,18 @@ class ArmController:
             raise SafetyError(f"gripper opening {opening_m} m outside 0 … {gen3.GRIPPER_STROKE_M} m")
         self.backend.send_gripper(float(opening_m))
 
-    def execute(self, traj: JointTrajectory, interrupt=None, on_tick=None) -> ExecutionReport:
-        """Check the whole trajectory against the measured state, then stream it one sample per tick.
-        `interrupt()` → a reason string aborts (an external stop); `on_tick(state)` sees every measured state.
-        Raises SafetyError, with no motion, when the check fails."""
+    def execute(self, traj: JointTrajectory, interrupt=None, on_tick=None,
+                speed_scale: float | None = None) -> ExecutionReport:
+        """Check the whole trajectory against the measured state, then stream it one sample per tick (or hand
+        it to a backend that executes trajectories itself). `interrupt()` → a reason string aborts (an external
+        stop); `on_tick(state)` sees every measured state. `speed_scale` is the fraction of the velocity limits
+        the motion was planned with (None: the trajectory's own peak). Raises SafetyError, with no motion,
+        when the check fails; any other exception stops the arm first."""
         self.estop.check()
         state = self._trusted_state()
         self.safety.check_trajectory(traj, state.q_rad)
+        if self.backend.executes_trajectories:
+            return self._execute_on_backend(traj, interrupt, on_tick, speed_scale)
         dts = np.diff(traj.times_s)
         self.moving = True
         try:
@@ -149,9 +176,90 @@ class ArmController:
                 self.watchdog.feed()
                 self.backend.advance(float(dts[k - 1]))
             return ExecutionReport(True, "done", len(traj.q_rad))
+        except BaseException as exc:
+            self._stop_after(exc)
+            raise
         finally:
             self.moving = False
             self.watchdog.disarm()
+
+    def _stop_after(self, exc: BaseException) -> None:
+        """Stop the arm after an exception in a motion; if even the checked hold fails, halt without one."""
+        log.error("motion failed (%s: %s): stopping the arm", type(exc).__name__, exc)
+        try:
+            self.stop(f"motion failed: {type(exc).__name__}")
+        except Exception:
+            log.exception("holding after the failure failed too; halting")
+            try:
+                self.backend.halt()
+            except Exception:
+                log.exception("halting failed: the arm may still be moving")
+
+    def _velocity_cap(self, traj: JointTrajectory, speed_scale: float | None) -> np.ndarray:
+        vmax = self.safety.velocity_limits
+        if speed_scale is None:  # a trajectory planned elsewhere (a primitive): its own peak
+            speed_scale = float(np.max(traj.max_velocity() / vmax)) if len(traj.times_s) > 1 else 0.0
+        return vmax * float(np.clip(speed_scale, 0.05, 1.0))
+
+    def _deviation(self, traj: JointTrajectory, q, t_s: float | None, window_s: float = 0.1) -> tuple[float, int]:
+        """(rad, joint) of the measured q from the nearest plan sample within ±window_s of t_s (the plan's
+        start before the hardware started playing it): how far the arm is off its plan, allowing for the
+        time the feedback and the notifications take."""
+        times = traj.times_s
+        if t_s is None:
+            near = traj.q_rad[:1]
+        else:
+            lo, hi = np.searchsorted(times, [t_s - window_s, t_s + window_s])
+            near = traj.q_rad[max(0, min(lo, len(times) - 1)):max(hi, lo + 1)]
+        err = np.abs(near - np.asarray(q)[None, :])
+        k = int(np.argmin(err.max(axis=1)))
+        return float(err[k].max()), int(np.argmax(err[k]))
+
+    def _execute_on_backend(self, traj, interrupt, on_tick, speed_scale) -> ExecutionReport:
+        """The hardware plays the checked trajectory; every period the backend polls back and this checks
+        what streaming would: a stop, the watchdog, fresh and plausible state, the e-stop, and the distance
+        from the plan (beyond `position_tolerance_rad` the motion is aborted)."""
+        tol = self.limits.position_tolerance_rad
+        ticks = [0]
+
+        def poll(t_s):
+            ticks[0] += 1
+            reason = interrupt() if interrupt is not None else None
+            if self.watchdog.expired():
+                reason = f"watchdog: control loop stalled for more than {self.watchdog.timeout_s:.2f} s"
+            self._last_target = traj.q_rad[0] if t_s is None else traj.sample(t_s)
+            state = self.measure()
+            stale_s = max(self.clock() - self._state_fresh_at, state.age_s)
+            if stale_s > self.limits.state_timeout_s:
+                reason = f"no new arm state for more than {self.limits.state_timeout_s:.2f} s"
+            if on_tick is not None:
+                on_tick(state)
+            if self.estop.engaged:
+                reason = f"e-stop: {self.estop.reason}"
+            if not reason:
+                dev, joint = self._deviation(traj, state.q_rad, t_s)
+                if dev > tol:
+                    reason = (f"joint {joint + 1} is {dev:.3f} rad from its plan at t = {t_s or 0.0:.2f} s "
+                              f"(tolerance {tol})")
+            self.watchdog.feed()
+            return reason
+
+        request = TrajectoryRequest(traj, self._velocity_cap(traj, speed_scale))
+        self.moving = True
+        try:
+            self.watchdog.feed()
+            outcome = self.backend.execute_trajectory(request, poll)
+        except BaseException as exc:
+            self._stop_after(exc)
+            raise
+        finally:
+            self.moving = False
+            self.watchdog.disarm()
+        if not outcome.completed:
+            self.stop(outcome.reason)
+            return ExecutionReport(False, outcome.reason, ticks[0])
+        self._last_target = np.array(traj.q_rad[-1], dtype=float)
+        return ExecutionReport(True, "done", ticks[0])
 
     def _send(self, q_checked: np.ndarray) -> None:
         self.backend.send_joint_target(q_checked)
@@ -221,15 +329,27 @@ class ArmController:
             self.stop(f"e-stop: {self.estop.reason}")
         return s
 
+    def _on_estop(self, ev) -> None:
+        """EStop listener, in the engaging thread: the hardware's emergency stop, at once."""
+        if not ev.engaged:
+            return
+        try:
+            self.backend.emergency_stop(ev.reason)
+        except Exception:  # the listener must not keep the e-stop from the other listeners
+            log.exception("the backend's emergency stop failed")
+
     def engage_estop(self, reason: str = "e-stop", source: str = "local") -> None:
         """Latch the e-stop (any thread); a running motion stops at its next tick, an idle arm at the next
         `tick`."""
         self.estop.engage(reason, source)
 
     def clear_estop(self, source: str) -> None:
-        """Re-arm only: nothing is sent; the next motion plans from the measured configuration. The state
+        """Re-arm only: the arm's own faults are cleared (raises, leaving the e-stop engaged, when the arm still
+        reports one), no target is sent; the next motion plans from the measured configuration. The state
         monitor restarts from the next reading."""
         with self._lock:
+            self.backend.clear_faults()
+            self.arm_fault = ""
             self.estop.clear(source)
             self.state_monitor.reset()
             self.backend.reset_state_checks()
