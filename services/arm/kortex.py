@@ -1,0 +1,822 @@
+"""The Kortex backend: a real Kinova Gen3 through Kinova's `kortex_api` (imported lazily, in `_sdk`).
+
+Links. Commands go over TCP (port 10000) with their own session; feedback comes over UDP (port 10001) with a
+second session, read by a thread of its own at `feedback_rate_hz` (≥ 100 Hz). Every call has a timeout:
+`control_timeout_ms` (50 ms) for calls in the control path (stop, e-stop, speeds, feedback), the longer
+`setup_timeout_ms` for set-up. A lost feedback link is reconnected in its thread, the command link before the
+next motion, both with exponential back-off; a failed CreateSession closes its transport.
+
+Motion. `execution: trajectory` (the default): the controller's checked trajectory is resampled at the 1 ms
+the arm plays and sent with PlayPreComputedJointTrajectory; the arm executes it and stops at its end by
+itself. The backend waits for ACTION_END / ACTION_ABORT on the action notification topic, with a timeout,
+polling the controller every period; a stop, the e-stop, stale feedback or a deviation from the plan abort
+it with Stop. `execution: speeds` streams SendJointSpeedsCommand instead, bounded: the plan's velocity
+(feed-forward) plus a proportional term on the position error, clipped at the commanded velocity scale; a
+deadman thread sends zero speeds and Stop when no fresh command came for `deadman_s` (joint speeds persist on
+the arm until Stop); a deviation beyond `limits.position_tolerance_rad` aborts. After every trajectory and
+every exception: zero speeds and Stop, always.
+
+E-stop and faults. `emergency_stop` → ApplyEmergencyStop (the arm stays in fault until ClearFaults, which the
+operator's clear sends). A fault or hardware e-stop the arm reports (the arm state IN_FAULT, the base or an
+actuator fault bank) is reported in every reading (`MeasuredState.arm_fault`), and the controller latches the
+project's e-stop on it.
+
+Angles. The arm reports degrees in 0…360; readings are unwrapped (shared/robot/angles.py) so continuous joints
+keep their turns, and each trajectory is shifted by whole turns so that its first sample lies in ±180°, the
+range the arm compares its position with; a plan through ±π is sent as it is, continuous.
+
+Credentials come from the environment (`D3F_KORTEX_USERNAME`, `D3F_KORTEX_PASSWORD`, names configurable) or
+from a secret file named in the config (`credentials_file`: one line `username:password`, mode 0600). There is
+no default; the password is read when a session is opened, never stored on the backend, never logged.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import stat
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from services.arm.backends import ArmBackend, MeasuredState, TrajectoryOutcome, TrajectoryRequest
+from shared.robot import description as gen3
+from shared.robot.angles import JointUnwrapper, hardware_offsets
+from shared.robot.safety import SafetyError, SafetyLimits, StateFault, StateMonitor
+from shared.robot.trajectory import resample, velocity_at
+
+log = logging.getLogger("d3f.arm.kortex")
+
+SDK_HINT = ("the kortex backend needs Kinova's kortex_api package: download kortex_api-2.x-py3-none-any.whl "
+            "from github.com/Kinovarobotics/kortex (Releases), then `pip install --no-deps kortex_api-*.whl "
+            "'protobuf==3.20.*'` in the service's environment")
+USERNAME_ENV = "D3F_KORTEX_USERNAME"
+PASSWORD_ENV = "D3F_KORTEX_PASSWORD"
+N_JOINTS = 7
+PRECOMPUTED_STEP_S = 0.001  # the arm plays pre-computed trajectories at exactly 1 ms per sample
+PRECOMPUTED_MAX_S = 30.0  # and accepts at most 30 s (30 000 samples)
+EXECUTION_MODES = ("trajectory", "speeds")
+GRIPPER_MODES = ("auto", "none", "robotiq_2f_85")
+
+
+class KortexError(RuntimeError):
+    """The arm or its link failed (or refused to start)."""
+
+
+class KortexCredentialsError(KortexError):
+    """No usable credentials: nothing was sent to the arm."""
+
+
+class TrajectoryRejected(SafetyError):
+    """A trajectory the arm could not play as checked (too long, too fast once resampled); nothing was sent."""
+
+
+def load_credentials(credentials_file: str = "", username_env: str = USERNAME_ENV,
+                     password_env: str = PASSWORD_ENV) -> tuple[str, str]:
+    """(username, password) from the secret file when one is named, else from the two environment variables.
+
+    The file holds one line `username:password`; it must be a regular file of this user that no one else may
+    read (mode 0600 or stricter). Raises KortexCredentialsError, naming where it looked, never the password."""
+    if credentials_file:
+        path = Path(credentials_file).expanduser()
+        try:
+            st = path.stat()
+        except OSError as exc:
+            raise KortexCredentialsError(f"Kortex credentials file {path} cannot be read: {exc.strerror}") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise KortexCredentialsError(f"Kortex credentials file {path} is not a regular file")
+        if st.st_uid != os.getuid():
+            raise KortexCredentialsError(f"Kortex credentials file {path} belongs to uid {st.st_uid}, not to "
+                                         f"this user ({os.getuid()})")
+        if st.st_mode & 0o077:
+            raise KortexCredentialsError(f"Kortex credentials file {path} may be read by other users (mode "
+                                         f"{oct(st.st_mode & 0o777)}); chmod 600 it")
+        lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+        if not lines or ":" not in lines[0]:
+            raise KortexCredentialsError(f"Kortex credentials file {path} must hold one line username:password")
+        username, password = lines[0].split(":", 1)
+        if not username or not password:
+            raise KortexCredentialsError(f"Kortex credentials file {path}: empty username or password")
+        return username, password
+    username, password = os.environ.get(username_env, ""), os.environ.get(password_env, "")
+    if not username or not password:
+        missing = [name for name, v in ((username_env, username), (password_env, password)) if not v]
+        raise KortexCredentialsError(
+            f"no Kortex credentials: {' and '.join(missing)} not set in the arm service's environment. Set "
+            f"{username_env} and {password_env}, or name a secret file in the backend config "
+            f"(credentials_file: /path, one line username:password, mode 0600). There is no default.")
+    return username, password
+
+
+def _sdk() -> SimpleNamespace:
+    """Kinova's modules; a missing or broken install (its import failure is not always an ImportError, e.g.
+    with a protobuf it was not built for) gives one error naming the package and how to install it."""
+    try:
+        from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
+        from kortex_api.autogen.client_stubs.BaseCyclicClientRpc import BaseCyclicClient
+        from kortex_api.autogen.client_stubs.DeviceConfigClientRpc import DeviceConfigClient
+        from kortex_api.autogen.messages import (Base_pb2, Common_pb2, Errors_pb2, ProductConfiguration_pb2,
+                                                 Session_pb2)
+        from kortex_api.Exceptions.KServerException import KServerException
+        from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
+        from kortex_api.SessionManager import SessionManager
+        from kortex_api.TCPTransport import TCPTransport
+        from kortex_api.UDPTransport import UDPTransport
+    except Exception as exc:
+        raise KortexError(f"{SDK_HINT} ({type(exc).__name__}: {exc})") from exc
+    return SimpleNamespace(**{k: v for k, v in locals().items() if k != "exc"})
+
+
+def _enum_name(enum, value) -> str:
+    try:
+        return enum.Name(int(value))
+    except Exception:
+        return str(value)
+
+
+class _Link:
+    """One transport, its router and its session (the TCP command link or the UDP feedback link)."""
+
+    def __init__(self, sdk, ip: str, port: int, udp: bool, name: str):
+        self.sdk, self.ip, self.port, self.udp, self.name = sdk, ip, port, udp, name
+        self.transport = self.router = self.session = None
+        self.broken = False
+
+    def _on_router_error(self, exc) -> None:
+        self.broken = True
+        log.error("Kortex %s link to %s:%d: %s", self.name, self.ip, self.port, exc)
+
+    def open(self, credentials, session_inactivity_ms: int, connection_inactivity_ms: int, options) -> None:
+        """Connect and create the session; whatever fails, the transport is closed again."""
+        sdk = self.sdk
+        self.transport = sdk.UDPTransport() if self.udp else sdk.TCPTransport()
+        self.router = sdk.RouterClient(self.transport, self._on_router_error)
+        self.transport.connect(self.ip, self.port)
+        try:
+            username, password = credentials()
+            info = sdk.Session_pb2.CreateSessionInfo()
+            info.username = username
+            info.password = password
+            info.session_inactivity_timeout = int(session_inactivity_ms)
+            info.connection_inactivity_timeout = int(connection_inactivity_ms)
+            del password  # only the session info holds it, until the call returns
+            self.session = sdk.SessionManager(self.router)
+            try:
+                self.session.CreateSession(info, options=options)
+            except Exception as exc:
+                raise KortexError(f"could not open a Kortex session on {self.ip}:{self.port} ({self.name}) as "
+                                  f"{username!r}: {type(exc).__name__}: {exc}") from None
+            finally:
+                info.password = ""
+        except BaseException:
+            self.session = None
+            self._disconnect()
+            raise
+        self.broken = False
+        log.info("Kortex %s session open on %s:%d", self.name, self.ip, self.port)
+
+    def _disconnect(self) -> None:
+        transport, self.transport = self.transport, None
+        if transport is not None:
+            try:
+                transport.disconnect()
+            except Exception as exc:
+                log.warning("disconnecting the Kortex %s transport: %s: %s", self.name, type(exc).__name__, exc)
+
+    def close(self, options) -> None:
+        """Close the session (bounded by `options`' timeout), then the transport, whatever the first did."""
+        session, self.session = self.session, None
+        try:
+            if session is not None:
+                session.CloseSession(options=options)
+        except Exception as exc:
+            log.warning("closing the Kortex %s session: %s: %s", self.name, type(exc).__name__, exc)
+        finally:
+            self._disconnect()
+
+
+class KortexArm(ArmBackend):
+    """A real Gen3 over the Kortex API. See the module docstring for what it guarantees; the arguments are
+    the `backend:` section of the arm service's config (type: kortex).
+
+    ip: the arm's address. credentials_file / username_env / password_env: where the credentials are (no
+    default credentials, and none in the config). execution: trajectory | speeds. feedback_rate_hz: cyclic
+    feedback rate (≥ 100). control_timeout_ms / setup_timeout_ms: call timeouts. connection_inactivity_timeout_ms:
+    the arm stops motions started by this session when the link is silent this long. position_gain_per_s,
+    deadman_s: the speeds mode. start_timeout_s / end_margin_s: how long a pre-computed trajectory may take to
+    start, and to end after its duration. goal_tolerance_rad: how close the arm must end to the plan's end.
+    gripper: auto (from the product configuration) | none | robotiq_2f_85. reconnect_min_s / reconnect_max_s /
+    reconnect_timeout_ms: the back-off between reconnection attempts and the timeout of each. limits: the
+    safety limits (for the per-sample plausibility check). clock: the monotonic clock (s).
+    """
+
+    executes_trajectories = True
+
+    def __init__(self, ip: str = "", port: int = 10000, cyclic_port: int = 10001, credentials_file: str = "",
+                 username_env: str = USERNAME_ENV, password_env: str = PASSWORD_ENV,
+                 execution: str = "trajectory", feedback_rate_hz: float = 200.0, control_timeout_ms: int = 50,
+                 setup_timeout_ms: int = 3000, session_inactivity_timeout_ms: int = 60000,
+                 connection_inactivity_timeout_ms: int = 2000, position_gain_per_s: float = 2.0,
+                 deadman_s: float = 0.1, start_timeout_s: float = 2.0, end_margin_s: float = 1.0,
+                 goal_tolerance_rad: float = 0.01, settle_s: float = 0.5, gripper: str = "auto",
+                 reconnect_min_s: float = 0.1, reconnect_max_s: float = 2.0, reconnect_timeout_ms: int = 500,
+                 close_timeout_s: float = 3.0,
+                 limits: SafetyLimits | None = None, clock=time.monotonic, **unknown):
+        if unknown.keys() & {"password", "username"}:
+            raise KortexCredentialsError(
+                "Kortex credentials are not read from the config or the command line: set "
+                f"{username_env} / {password_env} in the service's environment, or name a secret file "
+                "(credentials_file)")
+        if unknown:
+            raise ValueError(f"kortex backend: unknown settings {sorted(unknown)}")
+        if not ip:
+            raise ValueError("kortex backend: `ip` (the arm's address) is required")
+        if execution not in EXECUTION_MODES:
+            raise ValueError(f"kortex backend: execution must be one of {EXECUTION_MODES}, got {execution!r}")
+        if gripper not in GRIPPER_MODES:
+            raise ValueError(f"kortex backend: gripper must be one of {GRIPPER_MODES}, got {gripper!r}")
+        if not feedback_rate_hz >= 100:
+            raise ValueError(f"kortex backend: feedback_rate_hz must be ≥ 100, got {feedback_rate_hz}")
+        if not (0 < deadman_s <= 0.5 and control_timeout_ms > 0 and setup_timeout_ms > 0):
+            raise ValueError("kortex backend: deadman_s must be in (0, 0.5], timeouts positive")
+        self._credentials_source = (credentials_file, username_env, password_env)
+        load_credentials(*self._credentials_source)  # fail here, before anything is opened
+        self.sdk = sdk = _sdk()
+        self.ip = ip
+        self.execution = execution
+        self.clock = clock
+        self.limits = limits or SafetyLimits()
+        self.vmax = np.asarray(gen3.VELOCITY_LIMITS_RAD_S, dtype=float)
+        self.feedback_period_s = 1.0 / float(feedback_rate_hz)
+        self.stale_after_s = max(0.05, 5 * self.feedback_period_s)
+        self.control_timeout_ms, self.setup_timeout_ms = int(control_timeout_ms), int(setup_timeout_ms)
+        self._session_ms = (int(session_inactivity_timeout_ms), int(connection_inactivity_timeout_ms))
+        self.gain, self.deadman_s, self.settle_s = float(position_gain_per_s), float(deadman_s), float(settle_s)
+        self.start_timeout_s, self.end_margin_s = float(start_timeout_s), float(end_margin_s)
+        self.goal_tolerance_rad = float(goal_tolerance_rad)
+        self._backoff = (float(reconnect_min_s), float(reconnect_max_s))
+        self.reconnect_timeout_ms = int(reconnect_timeout_ms)
+        self.close_timeout_s = float(close_timeout_s)
+        self._gripper_mode = gripper
+        self.gripper_attached = False
+        self.stroke_m = gen3.GRIPPER_STROKE_M
+
+        # Measured state, written by the feedback thread.
+        self._state_lock = threading.Lock()
+        self._latest: MeasuredState | None = None
+        self._fault = ""
+        self._frame_id = None
+        self._unwrap = JointUnwrapper()
+        self._monitor = StateMonitor(self.vmax, self.limits)
+        self.feedback_frames = self.feedback_errors = self.feedback_stale_frames = 0
+        # Speed commands and their deadman.
+        self._send_lock = threading.Lock()
+        self._dm_armed = False
+        self._dm_fed = 0.0
+        self._dm_tripped = False
+        # Action notifications, from the SDK's notification thread.
+        self._notes: list = []
+        self._notes_lock = threading.Lock()
+        self._note_event = threading.Event()
+        self._notif_handle = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._tcp_next_try = 0.0
+        self._tcp_backoff = self._backoff[0]
+        self._control_failures = 0
+
+        self._tcp = _Link(sdk, ip, port, udp=False, name="command (TCP)")
+        self._udp = _Link(sdk, ip, cyclic_port, udp=True, name="feedback (UDP)")
+        try:
+            self._open_tcp()
+            self._open_udp()
+            self._start_thread(self._feedback_loop, "kortex-feedback")
+            self._start_thread(self._deadman_loop, "kortex-deadman")
+            deadline = self.clock() + self.setup_timeout_ms / 1000.0
+            while self._latest is None and self.clock() < deadline:
+                time.sleep(self.feedback_period_s)
+            if self._latest is None:
+                raise KortexError(f"no cyclic feedback from {ip}:{cyclic_port} within {self.setup_timeout_ms} ms")
+        except BaseException:
+            self._shutdown()
+            raise
+
+    # -- links -----------------------------------------------------------------------------------------------
+    def _options(self, timeout_ms: int):
+        opts = self.sdk.RouterClientSendOptions()
+        opts.timeout_ms = int(timeout_ms)
+        return opts
+
+    def _control(self):
+        return self._options(self.control_timeout_ms)
+
+    def _setup(self):
+        return self._options(self.setup_timeout_ms)
+
+    def _credentials(self):
+        return load_credentials(*self._credentials_source)
+
+    def _open_tcp(self) -> None:
+        """The command link, its checks, and the action notifications."""
+        sdk = self.sdk
+        self._tcp.open(self._credentials, *self._session_ms, self._setup())
+        try:
+            self.base = sdk.BaseClient(self._tcp.router)
+            self.device_config = sdk.DeviceConfigClient(self._tcp.router)
+            self._startup_checks()
+            self._stop_arm()  # joint speeds a previous process left running persist until Stop
+            self._notif_handle = self.base.OnNotificationActionTopic(
+                self._on_action, sdk.Common_pb2.NotificationOptions(), options=self._setup())
+        except BaseException:
+            self._tcp.close(self._options(min(self.setup_timeout_ms, 1000)))
+            raise
+        self._control_failures = 0
+
+    def _open_udp(self, timeout_ms: int | None = None) -> None:
+        self._udp.open(self._credentials, *self._session_ms, self._options(timeout_ms or self.setup_timeout_ms))
+        self.cyclic = self.sdk.BaseCyclicClient(self._udp.router)
+
+    def _startup_checks(self) -> None:
+        """7 actuators, single-level servoing, an arm that is ready (or in a fault the operator will clear),
+        the firmware version in the log, and whether a gripper this backend can drive is attached."""
+        sdk, base, opts = self.sdk, self.base, self._setup()
+        count = base.GetActuatorCount(options=opts).count
+        if count != N_JOINTS:
+            raise KortexError(f"the arm at {self.ip} reports {count} actuators; this backend drives the "
+                              f"{N_JOINTS}-DoF Gen3")
+        mode = sdk.Base_pb2.ServoingModeInformation()
+        mode.servoing_mode = sdk.Base_pb2.SINGLE_LEVEL_SERVOING
+        base.SetServoingMode(mode, options=opts)
+        got = base.GetServoingMode(options=opts).servoing_mode
+        if got != sdk.Base_pb2.SINGLE_LEVEL_SERVOING:
+            raise KortexError(f"the arm stays in servoing mode {_enum_name(sdk.Base_pb2.ServoingMode, got)} "
+                              f"after SetServoingMode(SINGLE_LEVEL_SERVOING)")
+        state = base.GetArmState(options=opts).active_state
+        name = _enum_name(sdk.Common_pb2.ArmState, state)
+        if state == sdk.Common_pb2.ARMSTATE_IN_FAULT:
+            log.warning("the arm at %s is in fault: the e-stop latches until the operator clears it", self.ip)
+        elif state != sdk.Common_pb2.ARMSTATE_SERVOING_READY:
+            raise KortexError(f"the arm at {self.ip} is in state {name}, not ARMSTATE_SERVOING_READY (is it "
+                              f"being driven by a joystick, a sequence or another client?)")
+        try:
+            v = int(self.device_config.GetFirmwareVersion(options=opts).firmware_version)
+            firmware = f"{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}.{v & 0xFF}"
+        except Exception as exc:
+            firmware = f"unknown ({type(exc).__name__}: {exc})"
+        self.firmware = firmware
+        pc = sdk.ProductConfiguration_pb2
+        if self._gripper_mode == "auto":
+            eet = base.GetProductConfiguration(options=opts).end_effector_type
+            self.gripper_attached = eet == pc.END_EFFECTOR_TYPE_ROBOTIQ_2F_85
+            if not self.gripper_attached and eet != pc.END_EFFECTOR_TYPE_NOT_INSTALLED:
+                log.warning("end effector %s is not driven by this backend: gripper commands are refused and "
+                            "its opening reported unknown", _enum_name(pc.EndEffectorType, eet))
+        else:
+            self.gripper_attached = self._gripper_mode == "robotiq_2f_85"
+        log.info("Gen3 at %s: firmware %s, %d actuators, %s, single-level servoing, gripper %s, execution %s",
+                 self.ip, firmware, count, name, "2F-85" if self.gripper_attached else "none", self.execution)
+
+    def _ensure_tcp(self) -> None:
+        """Reconnect the command link if it broke, no more often than the back-off allows."""
+        if not self._tcp.broken and self._control_failures < 3:
+            return
+        now = self.clock()
+        if now < self._tcp_next_try:
+            raise KortexError(f"the command link to {self.ip} is down; next reconnection in "
+                              f"{self._tcp_next_try - now:.1f} s")
+        log.warning("reconnecting the command link to %s", self.ip)
+        self._unsubscribe()
+        self._tcp.close(self._options(min(self.setup_timeout_ms, 500)))
+        try:
+            self._open_tcp()
+        except Exception as exc:
+            self._tcp.broken = True
+            self._tcp_next_try = self.clock() + self._tcp_backoff
+            self._tcp_backoff = min(2 * self._tcp_backoff, self._backoff[1])
+            raise KortexError(f"the command link to {self.ip} is down: {exc}") from exc
+        self._tcp_backoff = self._backoff[0]
+
+    def _call_failed(self, exc) -> None:
+        """Count failures that are not the arm's answer (timeouts, a broken transport): three in a row mark
+        the command link for reconnection."""
+        if not isinstance(exc, self.sdk.KServerException):
+            self._control_failures += 1
+
+    def _start_thread(self, fn, name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    # -- feedback --------------------------------------------------------------------------------------------
+    def _feedback_loop(self) -> None:
+        last_ok = self.clock()
+        backoff = self._backoff[0]
+        while not self._stop.is_set():
+            t0 = self.clock()
+            try:
+                fb = self.cyclic.RefreshFeedback(options=self._control())
+                self._on_feedback(fb, self.clock())
+                last_ok, backoff = self.clock(), self._backoff[0]
+            except Exception as exc:
+                self.feedback_errors += 1
+                if self.feedback_errors % 100 == 1:
+                    log.warning("cyclic feedback from %s failed: %s: %s", self.ip, type(exc).__name__, exc)
+                if self._udp.broken or self.clock() - last_ok > max(0.25, 20 * self.feedback_period_s):
+                    if self._stop.wait(backoff):
+                        return
+                    backoff = min(2 * backoff, self._backoff[1])
+                    self._reconnect_udp()
+                    last_ok = self.clock()  # give the new session its time before the next attempt
+                    continue
+            self._stop.wait(max(0.0, self.feedback_period_s - (self.clock() - t0)))
+
+    def _reconnect_udp(self) -> None:
+        log.warning("reconnecting the feedback link to %s", self.ip)
+        self._udp.close(self._options(min(self.control_timeout_ms * 4, 500)))
+        try:
+            self._open_udp(self.reconnect_timeout_ms)
+        except Exception as exc:
+            log.error("feedback link to %s not reopened: %s", self.ip, exc)
+
+    def _on_feedback(self, fb, t_s: float) -> None:
+        """One cyclic frame: degrees (0…360) → unwrapped radians, the arm's own fault flags, the gripper, and
+        the per-sample plausibility check (jumps between frames the control loop never reads count too)."""
+        if fb.frame_id == self._frame_id:
+            self.feedback_stale_frames += 1
+            return  # the same frame again: nothing new was measured
+        self._frame_id = fb.frame_id
+        acts = list(fb.actuators)
+        if len(acts) != N_JOINTS:
+            with self._state_lock:
+                self._fault = self._fault or f"feedback has {len(acts)} actuators, not {N_JOINTS}"
+            return
+        q = self._unwrap.update(np.radians([a.position for a in acts]))
+        dq = np.radians([a.velocity for a in acts])
+        grip = float("nan")
+        if self.gripper_attached:
+            motors = fb.interconnect.gripper_feedback.motor
+            if len(motors):
+                grip = float(self.stroke_m * (1.0 - np.clip(motors[0].position, 0.0, 100.0) / 100.0))
+        arm_fault = self._arm_fault(fb, acts)
+        with self._state_lock:
+            try:
+                self._monitor.check(q, t_s)
+            except StateFault as exc:
+                self._fault = self._fault or f"feedback sample: {exc}"
+            self._latest = MeasuredState(q, dq, grip, t_s, arm_fault=arm_fault)
+            self.feedback_frames += 1
+
+    def _arm_fault(self, fb, acts) -> str:
+        sdk = self.sdk
+        problems = []
+        if fb.base.active_state == sdk.Common_pb2.ARMSTATE_IN_FAULT:
+            problems.append("arm state ARMSTATE_IN_FAULT")
+        for bank in ("fault_bank_a", "fault_bank_b"):
+            bits = int(getattr(fb.base, bank))
+            if bits:
+                names = [_enum_name(sdk.Base_pb2.SafetyIdentifier, 1 << b) for b in range(32) if bits >> b & 1]
+                problems.append(f"base {bank} {', '.join(names)}")
+        for i, a in enumerate(acts):
+            if a.fault_bank_a or a.fault_bank_b:
+                problems.append(f"actuator {i + 1} faults 0x{int(a.fault_bank_a):x}/0x{int(a.fault_bank_b):x}")
+        return "; ".join(problems)
+
+    def read(self) -> MeasuredState:
+        """The newest cyclic reading (unwrapped rad), its age, and any implausible sample since the last read."""
+        with self._state_lock:
+            s, fault, self._fault = self._latest, self._fault, ""
+        if s is None:
+            raise KortexError(f"no feedback from the arm at {self.ip}")
+        return MeasuredState(s.q_rad.copy(), s.dq_rad_s.copy(), s.gripper_opening_m, s.t_s, fault, s.arm_fault,
+                             max(0.0, self.clock() - s.t_s))
+
+    def reset_state_checks(self) -> None:
+        with self._state_lock:
+            self._monitor.reset()
+            self._fault = ""
+
+    # -- stopping --------------------------------------------------------------------------------------------
+    def _benign(self, exc) -> bool:
+        """The arm refusing a stop because it is not moving or is already stopped by a fault / e-stop."""
+        codes = self.sdk.Errors_pb2
+        sub = getattr(exc, "get_error_sub_code", lambda: None)()
+        return isinstance(exc, self.sdk.KServerException) and sub in (
+            codes.ROBOT_NOT_MOVING, codes.ROBOT_IN_FAULT, codes.ROBOT_IN_EMERGENCY_STOP)
+
+    def _zero_speeds(self):
+        cmd = self.sdk.Base_pb2.JointSpeeds()
+        for i in range(N_JOINTS):
+            js = cmd.joint_speeds.add()
+            js.joint_identifier = i
+            js.value = 0.0
+            js.duration = 0
+        return cmd
+
+    def _stop_arm(self) -> str:
+        """Zero speeds, then Stop, each tried whatever the other did; "" when the arm took the Stop (or was
+        stopped already), else what failed. Never raises: it runs in finally blocks and in the deadman."""
+        self._dm_armed = False
+        problems = []
+        for what, call in (("zero speeds", lambda: self.base.SendJointSpeedsCommand(self._zero_speeds(),
+                                                                                 options=self._control())),
+                           ("Stop", lambda: self.base.Stop(options=self._control()))):
+            try:
+                call()
+            except Exception as exc:
+                if not self._benign(exc):
+                    self._call_failed(exc)
+                    problems.append(f"{what}: {type(exc).__name__}: {exc}")
+        if problems:
+            log.error("stopping the arm at %s: %s", self.ip, "; ".join(problems))
+        return "; ".join(p for p in problems if p.startswith("Stop"))
+
+    def halt(self) -> None:
+        err = self._stop_arm()
+        if err:
+            raise KortexError(f"the arm did not take the stop: {err}")
+
+    def hold(self, q_rad=None) -> None:
+        """The arm's own Stop: it decelerates and holds where it is; no target is needed."""
+        self.halt()
+
+    def emergency_stop(self, reason: str) -> None:
+        """ApplyEmergencyStop at once (the arm then refuses motion until ClearFaults); Stop if that fails."""
+        self._dm_armed = False
+        try:
+            self.base.ApplyEmergencyStop(options=self._control())
+            log.error("ApplyEmergencyStop sent to %s (%s)", self.ip, reason)
+        except Exception as exc:
+            self._call_failed(exc)
+            log.error("ApplyEmergencyStop to %s failed (%s: %s); sending Stop", self.ip, type(exc).__name__, exc)
+            self._stop_arm()
+
+    def clear_faults(self, wait_s: float = 1.0) -> None:
+        """ClearFaults, then wait for the feedback to show no fault; raises while the arm still reports one
+        (a hardware e-stop still pressed, a joint fault)."""
+        self._ensure_tcp()
+        self.base.ClearFaults(options=self._setup())
+        deadline = self.clock() + wait_s
+        fault = ""
+        while self.clock() < deadline:
+            time.sleep(self.feedback_period_s * 2)
+            with self._state_lock:
+                fault = self._latest.arm_fault if self._latest is not None else ""
+            if not fault:
+                log.warning("ClearFaults: the arm at %s reports no fault", self.ip)
+                return
+        raise KortexError(f"the arm still reports a fault after ClearFaults: {fault}")
+
+    # -- speeds ----------------------------------------------------------------------------------------------
+    def _send_speeds(self, speeds_rad_s) -> bool:
+        """One SendJointSpeedsCommand (deg/s). Refused (False) once the deadman tripped: a stalled loop that
+        wakes up must not start the arm again. A nonzero command (re)arms the deadman."""
+        speeds = np.asarray(speeds_rad_s, dtype=float)
+        cmd = self.sdk.Base_pb2.JointSpeeds()
+        for i, v in enumerate(np.degrees(speeds)):
+            js = cmd.joint_speeds.add()
+            js.joint_identifier = i
+            js.value = float(v)
+            js.duration = 0  # not implemented by the arm: speeds persist until Stop
+        with self._send_lock:
+            moving = bool(np.any(speeds != 0.0))
+            if moving and self._dm_tripped:
+                return False
+            try:
+                self.base.SendJointSpeedsCommand(cmd, options=self._control())
+            except Exception as exc:
+                self._call_failed(exc)
+                raise
+            self._dm_armed, self._dm_fed = moving, self.clock()
+        return True
+
+    def _deadman_loop(self) -> None:
+        # Wakes every deadman_s / 20 and trips at 0.9 deadman_s, so that the Stop goes out within deadman_s
+        # of the last fresh command.
+        while not self._stop.wait(self.deadman_s / 20):
+            if self._dm_armed and self.clock() - self._dm_fed > 0.9 * self.deadman_s:
+                self._trip_deadman()
+
+    def _trip_deadman(self) -> None:
+        log.error("deadman: no fresh joint speed command for %.0f ms; stopping the arm", self.deadman_s * 1000)
+        self._stop_arm()
+        with self._send_lock:  # a command in flight has landed now; nothing new goes out after this
+            self._dm_tripped = True
+        self._stop_arm()
+
+    def send_joint_target(self, q_rad) -> None:
+        """Track q (7,) unwrapped rad with one proportional speed command, guarded by the deadman (the
+        controller only streams to backends that do not execute trajectories; this is for direct use)."""
+        q = self.read().q_rad
+        cap = self.vmax * self.limits.velocity_scale
+        if not self._send_speeds(np.clip(self.gain * (np.asarray(q_rad, float) - q), -cap, cap)):
+            raise KortexError("the deadman tripped: speed commands are refused until the next motion")
+
+    def send_gripper(self, opening_m: float) -> None:
+        """Open the 2F-85 to opening_m (m between the fingers); refused when no such gripper is attached."""
+        if not self.gripper_attached:
+            raise ValueError(f"no gripper this backend drives is attached to the arm at {self.ip}")
+        self._ensure_tcp()
+        cmd = self.sdk.Base_pb2.GripperCommand()
+        cmd.mode = self.sdk.Base_pb2.GRIPPER_POSITION
+        finger = cmd.gripper.finger.add()
+        finger.finger_identifier = 1
+        finger.value = float(np.clip(1.0 - opening_m / self.stroke_m, 0.0, 1.0))  # 0 open … 1 closed
+        self.base.SendGripperCommand(cmd, options=self._control())
+
+    # -- trajectories ----------------------------------------------------------------------------------------
+    def execute_trajectory(self, request: TrajectoryRequest, poll) -> TrajectoryOutcome:
+        """See ArmBackend.execute_trajectory. Zero speeds and Stop after it, however it ends."""
+        self._ensure_tcp()
+        try:
+            if self.execution == "speeds":
+                return self._execute_speeds(request, poll)
+            return self._execute_precomputed(request, poll)
+        finally:
+            self._stop_arm()
+
+    def _latest_q(self) -> np.ndarray:
+        with self._state_lock:
+            return self._latest.q_rad.copy()
+
+    def _execute_speeds(self, request: TrajectoryRequest, poll) -> TrajectoryOutcome:
+        traj, cap = request.trajectory, np.asarray(request.velocity_cap_rad_s, dtype=float)
+        period, tol = request.period_s, self.limits.position_tolerance_rad
+        duration = traj.duration_s
+        with self._send_lock:
+            self._dm_tripped = False
+        t0 = self.clock()
+        ticks = 0
+        while True:
+            t = self.clock() - t0
+            reason = poll(min(t, duration))
+            ticks += 1
+            if reason:
+                return TrajectoryOutcome(False, reason, ticks)
+            if self._dm_tripped:
+                return TrajectoryOutcome(False, f"deadman: no fresh speed command for more than "
+                                                f"{self.deadman_s * 1000:.0f} ms", ticks)
+            q = self._latest_q()
+            ref = traj.sample(t)
+            err = ref - q
+            if np.abs(err).max() > tol:
+                j = int(np.argmax(np.abs(err)))
+                return TrajectoryOutcome(False, f"joint {j + 1} is {abs(err[j]):.3f} rad from its plan "
+                                                f"(tolerance {tol})", ticks)
+            if t >= duration:
+                if np.abs(err).max() <= self.goal_tolerance_rad:
+                    return TrajectoryOutcome(True, "done", ticks)
+                if t > duration + self.settle_s:
+                    return TrajectoryOutcome(False, f"did not settle within {self.settle_s} s of the end "
+                                                    f"({np.abs(err).max():.3f} rad off)", ticks)
+            v = np.clip(velocity_at(traj, t) + self.gain * err, -cap, cap)
+            if not self._send_speeds(v):
+                return TrajectoryOutcome(False, f"deadman: no fresh speed command for more than "
+                                                f"{self.deadman_s * 1000:.0f} ms", ticks)
+            self._stop.wait(max(0.0, t0 + ticks * period - self.clock()))
+
+    def _build_precomputed(self, request: TrajectoryRequest):
+        """The arm's message for the checked trajectory, resampled at 1 ms and in degrees, its first sample in
+        ±180°. Refused (TrajectoryRejected, nothing sent) when it is longer than the arm accepts or when the
+        resampled curve would leave the velocity cap or the checked path."""
+        traj = request.trajectory
+        grid, pos, vel, acc = resample(traj, PRECOMPUTED_STEP_S)
+        if grid[-1] > PRECOMPUTED_MAX_S + 1e-9:
+            raise TrajectoryRejected(f"trajectory lasts {grid[-1]:.1f} s; the arm plays at most "
+                                     f"{PRECOMPUTED_MAX_S:.0f} s (set limits.max_motion_duration_s ≤ 30)")
+        cap = np.asarray(request.velocity_cap_rad_s, dtype=float)
+        over = np.argwhere(np.abs(vel) > cap * 1.05 + 1e-6)
+        if len(over):
+            k, j = (int(v) for v in over[0])
+            raise TrajectoryRejected(f"resampled, joint {j + 1} would move at {abs(vel[k, j]):.3f} rad/s, above "
+                                     f"the commanded cap {cap[j]:.3f}")
+        linear = np.stack([np.interp(grid, traj.times_s - traj.times_s[0], traj.q_rad[:, j])
+                           for j in range(traj.q_rad.shape[1])], axis=1)
+        if np.abs(pos - linear).max() > 1e-3:
+            raise TrajectoryRejected("the resampled trajectory strays more than 1 mrad from the checked one")
+        deg = np.degrees(pos - hardware_offsets(pos[0]))
+        vdeg, adeg = np.degrees(vel), np.degrees(acc)
+        base_pb2 = self.sdk.Base_pb2
+        msg = base_pb2.PreComputedJointTrajectory()
+        msg.mode = base_pb2.TRAJECTORY_CONTINUITY_MODE_POSITION
+        for k in range(len(grid)):
+            e = msg.trajectory_elements.add()
+            e.joint_angles.extend(deg[k].tolist())
+            e.joint_speeds.extend(vdeg[k].tolist())
+            e.joint_accelerations.extend(adeg[k].tolist())
+            e.time_from_start = round(float(grid[k]), 6)
+        return msg, len(grid)
+
+    def _on_action(self, notification) -> None:
+        with self._notes_lock:
+            self._notes.append((self.clock(), notification))
+        self._note_event.set()
+
+    def _take_notes(self) -> list:
+        with self._notes_lock:
+            notes, self._notes = self._notes, []
+            self._note_event.clear()
+        return notes
+
+    def _unsubscribe(self) -> None:
+        handle, self._notif_handle = self._notif_handle, None
+        if handle is not None:
+            try:
+                self.base.Unsubscribe(handle, options=self._control())
+            except Exception as exc:
+                log.warning("unsubscribing the action notifications: %s: %s", type(exc).__name__, exc)
+
+    def _error_report(self) -> str:
+        try:
+            report = self.base.GetTrajectoryErrorReport(options=self._setup())
+        except Exception as exc:
+            return f"(no error report: {type(exc).__name__}: {exc})"
+        out = []
+        for e in report.trajectory_error_elements:
+            out.append(f"{_enum_name(self.sdk.Base_pb2.TrajectoryErrorType, e.error_type)} on joint {e.index + 1}:"
+                       f" {e.error_value:g} not in [{e.min_value:g}, {e.max_value:g}]"
+                       + (f" ({e.message})" if e.message else ""))
+        return "; ".join(out) or "(empty error report)"
+
+    def _execute_precomputed(self, request: TrajectoryRequest, poll) -> TrajectoryOutcome:
+        base_pb2 = self.sdk.Base_pb2
+        traj = request.trajectory
+        msg, n = self._build_precomputed(request)
+        self._take_notes()
+        sent_at = self.clock()
+        started_at = None
+        ended = False
+        ticks = 0
+        # The upload grows with the trajectory: 30 000 samples take far longer than a control call.
+        self.base.PlayPreComputedJointTrajectory(msg, options=self._options(self.setup_timeout_ms + n // 10))
+        while not ended:
+            for at, note in self._take_notes():
+                if note.handle.action_type != base_pb2.PLAY_PRE_COMPUTED_TRAJECTORY:
+                    continue
+                ev = note.action_event
+                if ev == base_pb2.ACTION_PREPROCESS_ABORT:
+                    return TrajectoryOutcome(False, f"the arm rejected the trajectory: {self._error_report()}",
+                                             ticks)
+                if ev == base_pb2.ACTION_ABORT:
+                    detail = _enum_name(self.sdk.Errors_pb2.SubErrorCodes, note.abort_details)
+                    return TrajectoryOutcome(False, f"the arm aborted the trajectory ({detail})", ticks)
+                if ev == base_pb2.ACTION_START and started_at is None:
+                    started_at = at
+                if ev == base_pb2.ACTION_END:
+                    ended = True
+            if ended:
+                break
+            now = self.clock()
+            t = None if started_at is None else now - started_at
+            reason = poll(t)
+            ticks += 1
+            if reason:
+                return TrajectoryOutcome(False, reason, ticks)
+            if started_at is None and now - sent_at > self.start_timeout_s:
+                return TrajectoryOutcome(False, f"the arm did not start the trajectory within "
+                                                f"{self.start_timeout_s} s", ticks)
+            if t is not None and t > traj.duration_s + self.end_margin_s:
+                return TrajectoryOutcome(False, f"no ACTION_END within {self.end_margin_s} s of the trajectory's "
+                                                f"{traj.duration_s:.2f} s", ticks)
+            self._note_event.wait(request.period_s)
+        # The arm says it is done: it must be where the plan ends (the feedback may lag a frame or two).
+        goal = traj.q_rad[-1]
+        deadline = self.clock() + max(0.1, 10 * self.feedback_period_s)
+        while True:
+            err = float(np.abs(self._latest_q() - goal).max())
+            if err <= self.goal_tolerance_rad:
+                return TrajectoryOutcome(True, "done", ticks)
+            if self.clock() > deadline:
+                return TrajectoryOutcome(False, f"the trajectory ended {err:.3f} rad from its goal", ticks)
+            time.sleep(self.feedback_period_s)
+
+    # -- closing ---------------------------------------------------------------------------------------------
+    def _shutdown(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=max(0.5, 4 * self.control_timeout_ms / 1000))
+        if self._tcp.session is not None:
+            self._stop_arm()
+            self._unsubscribe()
+        opts = self._options(min(self.setup_timeout_ms, 1000))
+        for link in (self._tcp, self._udp):
+            try:
+                link.close(opts)
+            except Exception:
+                log.exception("closing the Kortex %s link", link.name)
+
+    def close(self) -> None:
+        """Zero speeds and Stop, then the sessions and transports; bounded by close_timeout_s even when a
+        call hangs or Stop fails (the arm's connection-inactivity timeout stops it then)."""
+        if self._closed:
+            return
+        self._closed = True
+        worker = threading.Thread(target=self._shutdown, name="kortex-close", daemon=True)
+        worker.start()
+        worker.join(self.close_timeout_s)
+        if worker.is_alive():
+            log.error("closing the Kortex links to %s took more than %.1f s; abandoning them", self.ip,
+                      self.close_timeout_s)
