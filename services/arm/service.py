@@ -5,7 +5,11 @@ stop and e-stop. Stale, future-stamped or excess commands are dropped and counte
 checked trajectory from the measured configuration, streamed as joint targets on `joint_target` for the sim
 (or sent to the Kortex API with backend type kortex). Refusals and drops go to the errors key, e-stop events
 to the safety key with their source. Commands run in this service's control thread, never in a Zenoh
-callback. The e-stop is cleared only through the operator's Unix socket on this host (`d3f arm clear-estop`).
+callback; the e-stop is the exception: engaging it reaches the backend's emergency stop (Kortex
+ApplyEmergencyStop) inside the callback that received it. A fault the arm reports latches the e-stop and goes
+to the errors key, as does feedback older than the backend allows. The e-stop is cleared only through the
+operator's Unix socket on this host (`d3f arm clear-estop`), which also clears the arm's faults. An exception
+escaping a backend call in the control loop stops the arm and is reported; the loop keeps serving.
 """
 
 from __future__ import annotations
@@ -132,7 +136,7 @@ def make_backend(spec: dict, bus: Bus, cfg: ArmServiceConfig) -> ArmBackend:
     if kind == "sim":
         return BusSimArm(bus, cfg.rig, cfg.arm_id, limits=SafetyLimits(**cfg.limits), **spec)
     if kind in BACKENDS:
-        return BACKENDS[kind](**spec)
+        return BACKENDS[kind](limits=SafetyLimits(**cfg.limits), **spec)
     raise ValueError(f"arm backend type {kind!r} unknown; available: sim, {', '.join(BACKENDS)}")
 
 
@@ -155,6 +159,8 @@ class ArmService:
         self.executed = 0
         self._state_seq = self._event_seq = 0
         self._last_drop_report = 0.0
+        self._last_stale_report = 0.0
+        self._reported_arm_fault = ""
         self.command_key = keys.arm_command(cfg.rig, cfg.arm_id)
         self.ctl.estop.listeners.append(self._on_estop_event)
         bus.subscribe(self.command_key, self._on_command, expected=ArmCommand)
@@ -191,7 +197,11 @@ class ArmService:
             return {"ok": False, "message": "the e-stop is not engaged"}
         was = estop.reason
         self.inbox.flush()  # commands sent while stopped never run after the clear
-        self.ctl.clear_estop(source)
+        try:
+            self.ctl.clear_estop(source)
+        except Exception as exc:  # the arm still reports a fault, or its link is down: stay latched
+            log.error("e-stop not cleared: %s", exc)
+            return {"ok": False, "message": f"e-stop not cleared: {exc}"}
         return {"ok": True, "message": f"e-stop cleared (was: {was}); the arm did not move and plans its next "
                                        f"motion from the measured configuration"}
 
@@ -209,6 +219,10 @@ class ArmService:
         if ev.engaged and ev.source == "state monitor":
             self.bus.report_error(keys.hardware_state(self.cfg.rig, self.cfg.arm_id),
                                   f"measured state not trusted, e-stop latched: {ev.reason}")
+        if ev.engaged and ev.source == "arm":
+            self._reported_arm_fault = self.ctl.arm_fault
+            self.bus.report_error(keys.hardware_state(self.cfg.rig, self.cfg.arm_id),
+                                  f"fault reported by the arm, e-stop latched: {ev.reason}")
 
     # -- control thread -------------------------------------------------------------------------------------
     def _interrupt(self):
@@ -260,11 +274,44 @@ class ArmService:
                               f"{drops.full}, cancelled by stop/e-stop: {drops.flushed}); "
                               f"{self.inbox.total.total} in all")
 
+    def _report_arm(self, s: MeasuredState) -> None:
+        """Arm faults the e-stop did not already report (it was engaged before), and stale feedback."""
+        fault = self.ctl.arm_fault
+        if fault and fault != self._reported_arm_fault:
+            self.bus.report_error(keys.hardware_state(self.cfg.rig, self.cfg.arm_id),
+                                  f"fault reported by the arm: {fault}")
+        self._reported_arm_fault = fault
+        stale_after = getattr(self.backend, "stale_after_s", float("inf"))
+        now = time.monotonic()
+        if s.age_s > stale_after and now - self._last_stale_report >= 1.0:
+            self._last_stale_report = now
+            self.bus.report_error(keys.hardware_state(self.cfg.rig, self.cfg.arm_id),
+                                  f"arm feedback is {s.age_s * 1000:.0f} ms old (more than "
+                                  f"{stale_after * 1000:.0f} ms): is the link to the arm down?")
+
+    def _halt_after(self, what: str, exc: Exception) -> None:
+        """An exception escaped a backend call: stop the arm (a checked hold, else the backend's plain halt),
+        report it, keep serving."""
+        log.exception("%s failed", what)
+        self.bus.report_error(self.command_key, f"{what} failed: {type(exc).__name__}: {exc}")
+        try:
+            self.ctl.stop(f"{what} failed")
+        except Exception:
+            log.exception("holding after the failure failed; halting")
+            try:
+                self.backend.halt()
+            except Exception:
+                log.exception("halting failed: the arm may still be moving")
+
     def step(self) -> None:
-        """One control period: a pending stop, then at most one command, then the state."""
-        if self.urgent.is_set():
-            self.urgent.clear()
-            self.ctl.stop("stop commanded")
+        """One control period: a pending stop, then at most one command, then the state. Nothing a backend
+        raises leaves this method: the arm is stopped and the failure reported instead."""
+        try:
+            if self.urgent.is_set():
+                self.urgent.clear()
+                self.ctl.stop("stop commanded")
+        except Exception as exc:
+            self._halt_after("stop", exc)
         cmd = self.inbox.take(timeout_s=1.0 / self.cfg.rate_hz)
         if cmd is not None:
             try:
@@ -273,11 +320,14 @@ class ArmService:
             except (SafetyError, PlanningError, ValueError) as exc:
                 self.bus.report_error(self.command_key, f"{cmd.kind} refused: {exc}")
             except Exception as exc:  # a backend failure: stop the arm, report, keep serving
-                log.exception("%s failed", cmd.kind)
-                self.bus.report_error(self.command_key, f"{cmd.kind} failed: {type(exc).__name__}: {exc}")
-                self.ctl.stop("command failed")
-        s = self.ctl.tick()
-        self.publish_state(s)
+                self._halt_after(cmd.kind, exc)
+        try:
+            s = self.ctl.tick()
+            self.publish_state(s)
+            self._report_arm(s)
+        except Exception as exc:
+            self._halt_after("state update", exc)
+            time.sleep(1.0 / self.cfg.rate_hz)  # a dead link must not spin the loop
         self._report_drops()
 
     def close(self) -> None:
