@@ -1,0 +1,2 @@
+class KException(Exception):
+    """Base of the Kortex API's exceptions."""

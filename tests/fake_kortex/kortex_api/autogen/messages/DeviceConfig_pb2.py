@@ -1,0 +1,3 @@
+from fakepb import message
+
+FirmwareVersion = message("FirmwareVersion", {"firmware_version": "int"})

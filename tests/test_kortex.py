@@ -1,0 +1,623 @@
+"""The Kortex backend against a strict Kortex test double (tests/fake_kortex: the real module paths and
+signatures, messages that reject unknown fields, a simulated Gen3 firmware). Assertions are on the calls the
+fake recorded and on what its joints did, not on how fast the test ran."""
+
+import importlib
+import json
+import logging
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.arm.backends import TrajectoryRequest
+from services.arm.controller import ArmController
+from shared.robot.kinematics import Gen3Kinematics
+from shared.robot.safety import SafetyError, SafetyLimits
+from shared.robot.trajectory import joint_move
+
+FAKE_DIR = Path(__file__).parent / "fake_kortex"
+PASSWORD = "pw-that-must-never-show-up"
+USER = "operator"
+START_DEG = [10.0, 20.0, 180.0, -120.0, 0.0, -60.0, 90.0]
+
+
+def _forget_fake_modules():
+    for name in list(sys.modules):
+        if name in ("fake_gen3", "fakepb") or name == "kortex_api" or name.startswith("kortex_api."):
+            del sys.modules[name]
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    """The fake kortex_api on sys.path for this test only; yields the fake_gen3 module."""
+    monkeypatch.syspath_prepend(str(FAKE_DIR))
+    _forget_fake_modules()
+    module = importlib.import_module("fake_gen3")
+    yield module
+    for arm in list(module._REGISTRY.values()):
+        arm.shutdown()
+    _forget_fake_modules()
+
+
+@pytest.fixture
+def creds(monkeypatch):
+    monkeypatch.setenv("D3F_KORTEX_USERNAME", USER)
+    monkeypatch.setenv("D3F_KORTEX_PASSWORD", PASSWORD)
+
+
+@pytest.fixture
+def kin():
+    return Gen3Kinematics()
+
+
+class Rig:
+    def __init__(self, fake_module):
+        self.fake_module = fake_module
+        self.backends = []
+
+    def arm(self, q_deg=START_DEG, **fake_kw):
+        return self.fake_module.FakeGen3(ip="192.0.2.10", username=USER, password=PASSWORD, q_deg=q_deg, **fake_kw)
+
+    def backend(self, gen3, **kw):
+        from services.arm.kortex import KortexArm
+
+        kw.setdefault("limits", SafetyLimits())
+        b = KortexArm(ip=gen3.ip, **kw)
+        self.backends.append(b)
+        return b
+
+
+@pytest.fixture
+def rig(fake, creds):
+    r = Rig(fake)
+    yield r
+    for b in r.backends:
+        b.close()
+
+
+def _off(gen3, q_rad) -> float:
+    """How far (rad) the fake's joints really are from q (unwrapped; the fake keeps its own turns)."""
+    from shared.robot.angles import wrap_to_pi
+
+    return float(np.abs(wrap_to_pi(np.radians(gen3.position()) - q_rad)).max())
+
+
+def _assert_stopped_after(gen3, t0):
+    """After t0 the arm got zero speeds and a Stop, and nothing moves it now."""
+    names = [c.method for c in gen3.calls if c.t >= t0]
+    assert "Stop" in names, names
+    last_motion = max((i for i, c in enumerate(gen3.calls) if c.t >= t0 and (
+        c.method == "PlayPreComputedJointTrajectory" or
+        (c.method == "SendJointSpeedsCommand" and any(c.detail)))), default=-1)
+    after = [c.method for c in gen3.calls[last_motion + 1:]]
+    assert "Stop" in after and "SendJointSpeedsCommand" in after, after
+    zero = [c for c in gen3.calls[last_motion + 1:] if c.method == "SendJointSpeedsCommand"]
+    assert all(not any(c.detail) for c in zero)
+    time.sleep(0.05)
+    assert not gen3.moving
+
+
+# -- credentials, sessions, start-up ---------------------------------------------------------------------------
+def test_missing_credentials_give_a_clear_error_and_nothing_is_opened(fake, monkeypatch, tmp_path):
+    from services.arm.kortex import KortexArm, KortexCredentialsError
+
+    gen3 = fake.FakeGen3(username=USER, password=PASSWORD)
+    monkeypatch.delenv("D3F_KORTEX_USERNAME", raising=False)
+    monkeypatch.delenv("D3F_KORTEX_PASSWORD", raising=False)
+    with pytest.raises(KortexCredentialsError) as err:
+        KortexArm(ip=gen3.ip)
+    msg = str(err.value)
+    assert "D3F_KORTEX_USERNAME" in msg and "D3F_KORTEX_PASSWORD" in msg and "credentials_file" in msg
+    assert "no default" in msg.lower()
+    # No admin/admin fallback, and the config cannot carry a password (nor can --set on a command line).
+    with pytest.raises(KortexCredentialsError, match="not read from the config"):
+        KortexArm(ip=gen3.ip, username="admin", password="admin")
+    secret = tmp_path / "kortex.secret"
+    secret.write_text(f"{USER}:{PASSWORD}\n")
+    secret.chmod(0o644)
+    with pytest.raises(KortexCredentialsError, match="chmod 600"):
+        KortexArm(ip=gen3.ip, credentials_file=str(secret))
+    with pytest.raises(KortexCredentialsError, match="cannot be read"):
+        KortexArm(ip=gen3.ip, credentials_file=str(tmp_path / "absent"))
+    assert gen3.calls == [] and gen3.open_transports == 0
+    secret.chmod(0o600)
+    arm = KortexArm(ip=gen3.ip, credentials_file=str(secret))
+    try:
+        assert gen3.sessions_created == {"tcp": 1, "udp": 1}
+    finally:
+        arm.close()
+
+
+def test_a_failed_session_closes_the_transport(fake, monkeypatch):
+    from services.arm.kortex import KortexArm, KortexError
+
+    gen3 = fake.FakeGen3(username=USER, password=PASSWORD)
+    monkeypatch.setenv("D3F_KORTEX_USERNAME", USER)
+    monkeypatch.setenv("D3F_KORTEX_PASSWORD", "wrong-password")
+    with pytest.raises(KortexError, match="could not open a Kortex session") as err:
+        KortexArm(ip=gen3.ip)
+    assert "wrong-password" not in str(err.value)
+    assert gen3.open_transports == 0 and gen3.disconnects == 1
+    # The command session works but the feedback session fails: both transports are closed again.
+    monkeypatch.setenv("D3F_KORTEX_PASSWORD", PASSWORD)
+    gen3.fail("CreateSession", lambda: TimeoutError("no answer"), times=None)
+    with pytest.raises(Exception):
+        KortexArm(ip=gen3.ip)
+    assert gen3.open_transports == 0
+    gen3.failures.clear()
+    original = gen3._m_CreateSession
+
+    def udp_fails(router, info):
+        if router.transport._kind == "udp":
+            raise gen3._server_error("METHOD_FAILED", "udp session refused")
+        return original(router, info)
+
+    gen3._m_CreateSession = udp_fails
+    with pytest.raises(KortexError, match="feedback"):
+        KortexArm(ip=gen3.ip)
+    assert gen3.open_transports == 0
+
+
+def test_startup_sets_single_level_servoing_checks_the_arm_and_logs_the_firmware(rig, caplog):
+    from services.arm.kortex import KortexError
+
+    caplog.set_level(logging.INFO, logger="d3f.arm.kortex")
+    gen3 = rig.arm()  # left in low-level servoing by another program
+    b = rig.backend(gen3)
+    names = gen3.names("tcp")
+    assert names.index("SetServoingMode") < names.index("OnNotificationActionTopic")
+    assert {"GetActuatorCount", "GetServoingMode", "GetArmState", "GetFirmwareVersion"} <= set(names)
+    assert "Stop" in names  # speeds a previous process left running are stopped before anything else
+    assert any("firmware 2.5.2" in r.getMessage() for r in caplog.records)
+    assert gen3.servoing_mode == 2  # SINGLE_LEVEL_SERVOING
+    # Control calls wait at most 50 ms, set-up calls longer; feedback comes over UDP only.
+    assert all(c.timeout_ms <= 50 for c in gen3.calls_of("RefreshFeedback") + gen3.calls_of("Stop"))
+    assert all(c.timeout_ms >= 1000 for c in gen3.calls_of("SetServoingMode") + gen3.calls_of("GetArmState"))
+    assert {c.channel for c in gen3.calls_of("RefreshFeedback")} == {"udp"}
+    b.close()
+    gen3.shutdown()
+    six = rig.arm(actuators=6)
+    with pytest.raises(KortexError, match="6 actuators"):
+        rig.backend(six)
+    assert six.open_transports == 0
+
+
+def test_cyclic_feedback_runs_at_100_hz_or_more_and_reports_its_age(rig):
+    gen3 = rig.arm()
+    b = rig.backend(gen3, feedback_rate_hz=200)
+    time.sleep(0.5)
+    t = np.array([c.t for c in gen3.calls_of("RefreshFeedback")])
+    assert len(t) > 20 and np.median(np.diff(t)) <= 0.01
+    s = b.read()
+    assert s.age_s < 0.05 and s.arm_fault == "" and s.fault == ""
+    assert np.allclose(s.q_rad[1], np.radians(20.0)) and np.allclose(s.q_rad[3], np.radians(-120.0))
+    gen3.freeze_feedback()
+    time.sleep(0.3)
+    assert b.read().age_s > b.stale_after_s
+
+
+# -- execution ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("execution", ["trajectory", "speeds"])
+def test_every_trajectory_ends_with_the_arm_stopped(rig, kin, execution):
+    gen3 = rig.arm()
+    b = rig.backend(gen3, execution=execution)
+    ctl = ArmController(b, kin)
+    q0 = b.read().q_rad
+    goals = [q0 + np.array([0.15, 0.05, 0, -0.05, 0, 0.05, 0.1]), q0]
+    for goal in goals:
+        t0 = time.monotonic()
+        rep = ctl.move_joints(goal, speed_scale=0.6)
+        assert rep.completed, rep.reason
+        _assert_stopped_after(gen3, t0)
+        assert _off(gen3, goal) < 0.011  # where the plan ends
+    # A stopped motion ends stopped too.
+    ticks = [0]
+
+    def stop_midway():
+        ticks[0] += 1
+        return "stop commanded" if ticks[0] == 35 else None
+
+    t0 = time.monotonic()
+    rep = ctl.move_joints(goals[0], speed_scale=0.6, interrupt=stop_midway)
+    assert not rep.completed and rep.reason == "stop commanded"
+    _assert_stopped_after(gen3, t0)
+    moved = _off(gen3, q0)
+    assert 0.01 < moved < 0.14, moved  # stopped on the way
+
+
+@pytest.mark.parametrize("execution", ["trajectory", "speeds"])
+def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
+    gen3 = rig.arm()
+    b = rig.backend(gen3, execution=execution)
+    ctl = ArmController(b, kin)
+    q0 = b.read().q_rad
+    goal = q0 + np.array([0.3, 0, 0, 0, 0, 0, 0])
+    ticks = [0]
+
+    def explode(state):
+        ticks[0] += 1
+        if ticks[0] == 20:
+            raise RuntimeError("publishing the state failed")
+
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="publishing"):
+        ctl.move_joints(goal, speed_scale=0.6, on_tick=explode)
+    _assert_stopped_after(gen3, t0)
+    assert _off(gen3, q0) < 0.25
+    # A Kortex error from the arm itself mid-motion (speeds mode: the next speed command) stops it too.
+    if execution == "speeds":
+        from kortex_api.Exceptions.KServerException import KServerException
+
+        ticks[0] = 0
+
+        def fail_next(state):
+            ticks[0] += 1
+            if ticks[0] == 10:
+                gen3.fail("SendJointSpeedsCommand", KServerException(3, 1, "injected"))
+
+        t0 = time.monotonic()
+        with pytest.raises(KServerException):
+            ctl.move_joints(q0, speed_scale=0.6, on_tick=fail_next)
+        _assert_stopped_after(gen3, t0)
+
+
+def test_a_stalled_control_thread_is_caught_by_the_deadman_within_100_ms(rig, kin):
+    gen3 = rig.arm()
+    b = rig.backend(gen3, execution="speeds", deadman_s=0.1)
+    # The controller's own watchdog is longer, so that the deadman is what catches the stall.
+    ctl = ArmController(b, kin, SafetyLimits(watchdog_timeout_s=1.0))
+    q0 = b.read().q_rad
+    ticks = [0]
+    stall = {}
+
+    def stall_at_15(state):
+        ticks[0] += 1
+        if ticks[0] == 15:
+            stall["t"] = time.monotonic()
+            time.sleep(0.4)  # the control thread stops, with a speed command running on the arm
+
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.4, speed_scale=0.8, on_tick=stall_at_15)
+    assert not rep.completed and "deadman" in rep.reason
+    t_stall = stall["t"]
+    fresh = [c for c in gen3.calls_of("SendJointSpeedsCommand") if c.t < t_stall and any(c.detail)]
+    last = fresh[-1]
+    stop = next(c for c in gen3.calls_of("Stop") if c.t > last.t)
+    # Joint speeds persist on the arm until Stop: the deadman stopped it 0.1 s after the last fresh command
+    # (with 20 ms for thread scheduling on a loaded machine), while the control thread was still stalled.
+    assert stop.t - last.t <= 0.1 + 0.02, stop.t - last.t
+    assert stop.t < t_stall + 0.4
+    # The stalled thread woke up to a tripped deadman: no speed command moved the arm again.
+    assert not any(any(c.detail) for c in gen3.calls_of("SendJointSpeedsCommand") if c.t > stop.t)
+    assert not gen3.moving
+
+
+def test_a_plan_crossing_pi_on_joint_1_executes_without_a_full_turn(rig, kin):
+    for start, delta_rad, execution in ((179.0, 0.1, "trajectory"), (-179.0, -0.1, "trajectory"),
+                                        (179.5, 0.05, "speeds"), (359.8, 0.05, "trajectory")):
+        q_deg = list(START_DEG)
+        q_deg[0] = start
+        gen3 = rig.arm(q_deg=q_deg)
+        b = rig.backend(gen3, execution=execution)
+        ctl = ArmController(b, kin)
+        q0 = b.read().q_rad
+        goal = q0 + np.eye(7)[0] * delta_rad
+        n0 = len(gen3.history)
+        rep = ctl.move_joints(goal, speed_scale=0.5)
+        assert rep.completed, (start, rep.reason)
+        path = np.array([q[0] for _, q in gen3.history[n0:]])
+        lo, hi = sorted((start, start + np.degrees(delta_rad)))
+        assert path.min() > lo - 0.5 and path.max() < hi + 0.5, (start, path.min(), path.max())
+        assert abs(gen3.position()[0] - (start + np.degrees(delta_rad))) < 0.6
+        assert abs(b.read().q_rad[0] - goal[0]) < 0.011  # the measured, unwrapped angle is the plan's
+        b.close()
+        gen3.shutdown()
+
+
+def test_a_trajectory_longer_than_the_arm_plays_is_refused_before_anything_is_sent(rig, kin):
+    from services.arm.kortex import TrajectoryRejected
+
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    ctl = ArmController(b, kin, SafetyLimits(max_motion_duration_s=60))
+    q0 = b.read().q_rad
+    with pytest.raises(TrajectoryRejected, match="30 s"):
+        ctl.move_joints(q0 + np.eye(7)[0] * 0.5, speed_scale=0.02)  # ~34 s
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
+    assert not gen3.moving
+
+
+def test_the_arms_own_rejection_is_reported_with_its_error_report(rig):
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    q0 = b.read().q_rad
+    # Checked by nobody here: 2 rad/s on joint 1, beyond what the firmware accepts (80°/s).
+    traj = joint_move(q0, q0 + np.eye(7)[0] * 0.5, np.full(7, 2.0), np.full(7, 40.0))
+    out = b.execute_trajectory(TrajectoryRequest(traj, np.full(7, 10.0)), lambda t_s: None)
+    assert not out.completed and "rejected" in out.reason and "INVALID_JOINT_SPEED" in out.reason
+    assert not gen3.moving
+
+
+def test_stale_feedback_stops_the_motion(rig, kin):
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    ctl = ArmController(b, kin, SafetyLimits(state_timeout_s=0.1))
+    q0 = b.read().q_rad
+    ticks = [0]
+
+    def freeze_at_10(state):
+        ticks[0] += 1
+        if ticks[0] == 10:
+            gen3.freeze_feedback()
+
+    t0 = time.monotonic()
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.4, speed_scale=0.5, on_tick=freeze_at_10)
+    assert not rep.completed and "no new arm state" in rep.reason
+    _assert_stopped_after(gen3, t0)
+
+
+def test_the_wrong_servoing_mode_is_refused_by_the_arm_and_leaves_it_stopped(rig, kin):
+    from kortex_api.Exceptions.KServerException import KServerException
+
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    ctl = ArmController(b, kin)
+    gen3.servoing_mode = 3  # someone switched the arm to low-level servoing
+    q0 = b.read().q_rad
+    with pytest.raises(KServerException, match="WRONG_SERVOING_MODE"):
+        ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
+    assert not gen3.moving
+
+
+def test_the_feedback_link_reconnects_with_backoff(rig):
+    gen3 = rig.arm()
+    b = rig.backend(gen3, reconnect_min_s=0.05, reconnect_max_s=0.4, reconnect_timeout_ms=100)
+    frames = b.feedback_frames
+    gen3.link_down("udp")
+    time.sleep(2.5)
+    attempts = [c.t for c in gen3.calls_of("CreateSession") if c.channel == "udp"][1:]
+    assert len(attempts) >= 3
+    gaps = np.diff(attempts)
+    assert gaps[-1] > gaps[0]  # backing off
+    gen3.link_up("udp")
+    deadline = time.monotonic() + 3
+    while b.feedback_frames <= frames + 5 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert b.feedback_frames > frames + 5 and gen3.sessions_created["udp"] >= 2
+    assert b.read().age_s < 0.1
+
+
+def test_close_is_bounded_even_when_stop_fails(rig):
+    from kortex_api.Exceptions.KServerException import KServerException
+
+    gen3 = rig.arm()
+    b = rig.backend(gen3, close_timeout_s=3.0)
+    gen3.fail("Stop", KServerException(3, 1, "stop refused"), times=None)
+    gen3.delay("CloseSession", 30.0)
+    t0 = time.monotonic()
+    b.close()
+    assert time.monotonic() - t0 < 3.5
+    assert "Stop" in [c.method for c in gen3.calls if c.t >= t0]
+    assert gen3.open_transports == 0  # both transports closed although the sessions never answered
+
+
+def test_gripper_opening_is_unknown_without_a_gripper(rig):
+    gen3 = rig.arm(gripper=False)
+    b = rig.backend(gen3)
+    assert np.isnan(b.read().gripper_opening_m)
+    with pytest.raises(ValueError, match="no gripper"):
+        b.send_gripper(0.02)
+    b.close()
+    gen3.shutdown()
+    with_gripper = rig.arm(gripper=True)
+    g = rig.backend(with_gripper)
+    assert abs(g.read().gripper_opening_m - 0.085) < 1e-9
+    g.send_gripper(0.0425)
+    assert abs(with_gripper.gripper_closed - 0.5) < 1e-9
+    time.sleep(0.05)
+    assert abs(g.read().gripper_opening_m - 0.0425) < 1e-6
+
+
+def test_the_password_is_never_logged_or_kept(rig, caplog, monkeypatch):
+    caplog.set_level(logging.DEBUG)
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    ArmController(b, Gen3Kinematics()).move_joints(b.read().q_rad + np.eye(7)[0] * 0.05)
+    b.close()
+    from services.arm.kortex import KortexArm, KortexError
+
+    monkeypatch.setenv("D3F_KORTEX_PASSWORD", PASSWORD + "-wrong")
+    with pytest.raises(KortexError) as err:
+        KortexArm(ip=gen3.ip)
+    assert PASSWORD not in str(err.value)
+    assert not any(PASSWORD in r.getMessage() for r in caplog.records)
+    assert all(PASSWORD not in repr(v) for v in (vars(b), vars(b._tcp), vars(b._udp)))
+    assert all(c.detail == USER for c in gen3.calls_of("CreateSession"))
+
+
+# -- e-stop and faults through the arm service ---------------------------------------------------------------
+class FakeBus:
+    def __init__(self):
+        self.errors, self.published, self.subs = [], [], {}
+
+    def subscribe(self, key, cb, expected=None):
+        self.subs[key] = cb
+
+    def publish(self, key, msg):
+        self.published.append((key, msg))
+
+    def report_error(self, key, message):
+        self.errors.append(message)
+
+
+def _service(rig, tmp_path, **backend):
+    from services.arm.service import ArmService, ArmServiceConfig
+
+    gen3 = rig.arm()
+    cfg = ArmServiceConfig(rig="kx", backend={"type": "kortex", "ip": gen3.ip, **backend},
+                           operator_socket=str(tmp_path / "op" / "arm.sock"), speed_scale=1.0)
+    svc = ArmService(cfg, FakeBus())
+    rig.backends.append(svc.backend)
+    return svc, gen3
+
+
+def _estop_command(**kw):
+    from shared.messages import ArmCommand
+
+    return ArmCommand(rig="kx", seq=1, stamp_ns=time.time_ns(), kind="estop", source="test", **kw)
+
+
+def test_the_estop_reaches_apply_emergency_stop_within_one_callback(rig, tmp_path):
+    from shared.messages import ArmCommand
+
+    svc, gen3 = _service(rig, tmp_path)
+    try:
+        q0 = svc.backend.read().q_rad
+        move = ArmCommand(rig="kx", seq=2, stamp_ns=time.time_ns(), kind="joint_position",
+                          joint_positions=q0 + np.eye(7)[0] * 0.6)
+        worker = threading.Thread(target=svc.handle, args=(move,))
+        worker.start()
+        deadline = time.monotonic() + 3
+        while not gen3.moving and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert gen3.moving
+        before = len(gen3.calls_of("ApplyEmergencyStop"))
+        svc._on_command(svc.command_key, _estop_command())  # the bus callback, in this thread
+        # Already there when the callback returns: not queued for the control thread.
+        assert len(gen3.calls_of("ApplyEmergencyStop")) == before + 1
+        assert not gen3.moving and gen3.estop_applied
+        worker.join(5)
+        assert not worker.is_alive()
+        with pytest.raises(SafetyError, match="e-stop"):
+            svc.handle(move)
+        # The operator's clear sends ClearFaults; the arm leaves its fault state.
+        reply = svc._on_operator("clear-estop", "operator (test)")
+        assert reply["ok"], reply
+        assert gen3.calls_of("ClearFaults") and not gen3.estop_applied and not svc.ctl.estop.engaged
+    finally:
+        svc.close()
+
+
+def test_a_fault_reported_by_the_arm_latches_the_estop_and_goes_to_the_errors_key(rig, tmp_path):
+    svc, gen3 = _service(rig, tmp_path)
+    try:
+        for _ in range(3):
+            svc.step()
+        assert not svc.ctl.estop.engaged
+        gen3.press_hardware_estop()
+        time.sleep(0.05)
+        for _ in range(3):
+            svc.step()
+        assert svc.ctl.estop.engaged and svc.ctl.estop.source == "arm"
+        assert any("fault reported by the arm" in m and "EMERGENCY_LINE_ACTIVATED" in m for m in svc.bus.errors)
+        assert any(e[1].TYPE == "safety_event" and e[1].source == "arm" for e in svc.bus.published)
+        # Clearing while the hardware e-stop is still pressed: refused, still latched.
+        reply = svc._on_operator("clear-estop", "operator (test)")
+        assert not reply["ok"] and "still reports" in reply["message"] and svc.ctl.estop.engaged
+        gen3.release_hardware_estop()
+        reply = svc._on_operator("clear-estop", "operator (test)")
+        assert reply["ok"], reply
+        svc.step()
+        assert not svc.ctl.estop.engaged
+        # An actuator fault while engaged by someone else is reported too.
+        svc._on_command(svc.command_key, _estop_command())
+        gen3.inject_fault(actuator=2, bits=0x4)
+        time.sleep(0.05)
+        svc.step()
+        assert any("actuator 3 faults 0x4" in m for m in svc.bus.errors)
+    finally:
+        svc.close()
+
+
+def test_an_exception_escaping_a_backend_call_in_the_control_loop_stops_the_arm(rig, tmp_path, monkeypatch):
+    svc, gen3 = _service(rig, tmp_path)
+    try:
+        svc.step()
+        calls = len(gen3.calls)
+
+        def broken():
+            raise ConnectionResetError("link lost")
+
+        monkeypatch.setattr(svc.backend, "read", broken)
+        svc.step()  # does not raise
+        assert any("failed: ConnectionResetError" in m for m in svc.bus.errors)
+        assert "Stop" in [c.method for c in gen3.calls[calls:]]
+    finally:
+        monkeypatch.undo()
+        svc.close()
+
+
+# -- the fake against the real wheel ---------------------------------------------------------------------------
+NAMES = {
+    "kortex_api.TCPTransport": ["TCPTransport"], "kortex_api.UDPTransport": ["UDPTransport"],
+    "kortex_api.RouterClient": ["RouterClient", "RouterClientSendOptions"],
+    "kortex_api.SessionManager": ["SessionManager"],
+    "kortex_api.Exceptions.KServerException": ["KServerException"],
+    "kortex_api.autogen.client_stubs.BaseClientRpc": ["BaseClient"],
+    "kortex_api.autogen.client_stubs.BaseCyclicClientRpc": ["BaseCyclicClient"],
+    "kortex_api.autogen.client_stubs.DeviceConfigClientRpc": ["DeviceConfigClient"],
+}
+ENUMS = {
+    "Base_pb2": ["SINGLE_LEVEL_SERVOING", "LOW_LEVEL_SERVOING", "ACTION_END", "ACTION_ABORT", "ACTION_START",
+                 "ACTION_PREPROCESS_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", "GRIPPER_POSITION",
+                 "TRAJECTORY_CONTINUITY_MODE_POSITION", "EMERGENCY_STOP_ACTIVATED", "EMERGENCY_LINE_ACTIVATED"],
+    "Common_pb2": ["ARMSTATE_IN_FAULT", "ARMSTATE_SERVOING_READY"],
+    "Errors_pb2": ["ROBOT_NOT_MOVING", "ROBOT_IN_FAULT", "ROBOT_IN_EMERGENCY_STOP", "WRONG_SERVOING_MODE",
+                   "CONTROL_WRONG_STARTING_POINT"],
+    "ProductConfiguration_pb2": ["END_EFFECTOR_TYPE_ROBOTIQ_2F_85", "END_EFFECTOR_TYPE_NOT_INSTALLED"],
+}
+METHODS = ["GetActuatorCount", "SetServoingMode", "GetServoingMode", "GetArmState", "GetProductConfiguration",
+           "SendJointSpeedsCommand", "SendGripperCommand", "Stop", "ApplyEmergencyStop", "ClearFaults",
+           "PlayPreComputedJointTrajectory", "GetTrajectoryErrorReport", "OnNotificationActionTopic", "Unsubscribe"]
+FIELDS = {"Base_pb2.PreComputedJointTrajectoryElement": ["joint_angles", "joint_speeds", "joint_accelerations",
+                                                         "time_from_start"],
+          "Base_pb2.JointSpeed": ["joint_identifier", "value", "duration"],
+          "Session_pb2.CreateSessionInfo": ["username", "password", "session_inactivity_timeout",
+                                            "connection_inactivity_timeout"]}
+
+_PROBE = """
+import importlib, inspect, json, sys
+names, enums, methods, fields = json.loads(sys.argv[1])
+out = {"classes": {}, "enums": {}, "methods": {}, "fields": {}}
+for mod, items in names.items():
+    m = importlib.import_module(mod)
+    out["classes"][mod] = [n for n in items if hasattr(m, n)]
+for mod, items in enums.items():
+    m = importlib.import_module("kortex_api.autogen.messages." + mod)
+    out["enums"][mod] = {n: getattr(m, n, None) for n in items}
+from kortex_api.autogen.client_stubs.BaseClientRpc import BaseClient
+for n in methods:
+    f = getattr(BaseClient, n, None)
+    out["methods"][n] = None if f is None else list(inspect.signature(f).parameters)
+for path, items in fields.items():
+    mod, cls = path.split(".")
+    c = getattr(importlib.import_module("kortex_api.autogen.messages." + mod), cls)
+    out["fields"][path] = sorted(f.name for f in c.DESCRIPTOR.fields) if hasattr(c, "DESCRIPTOR") else \\
+        sorted(c.FIELDS)
+print(json.dumps(out))
+"""
+
+
+def _probe(pythonpath: str | None):
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath
+    arg = json.dumps([NAMES, ENUMS, METHODS, FIELDS])
+    return subprocess.run([sys.executable, "-c", _PROBE, arg], env=env, capture_output=True, text=True, timeout=60,
+                          cwd="/")
+
+
+def test_the_fakes_names_match_the_real_wheel():
+    real = _probe(None)
+    if real.returncode != 0:
+        last = (real.stderr.strip().splitlines() or ["?"])[-1]
+        pytest.skip(f"Kinova's kortex_api wheel is not installed (or does not import here): {last}")
+    fake = _probe(str(FAKE_DIR))
+    assert fake.returncode == 0, fake.stderr
+    assert json.loads(fake.stdout) == json.loads(real.stdout)
