@@ -621,3 +621,20 @@ def test_the_fakes_names_match_the_real_wheel():
     fake = _probe(str(FAKE_DIR))
     assert fake.returncode == 0, fake.stderr
     assert json.loads(fake.stdout) == json.loads(real.stdout)
+
+
+def test_the_kortex_deploy_config_has_no_credentials_and_drives_the_arm(rig):
+    from services.arm.service import ArmServiceConfig, make_backend
+    from shared.config import load
+
+    cfg = load(ArmServiceConfig, "deploy/arm-kortex.yaml", ["backend.ip=192.0.2.10"])
+    import yaml
+
+    raw = yaml.safe_load(Path("deploy/arm-kortex.yaml").read_text())
+    assert not {"username", "password"} & set(raw["backend"]) and "admin" not in json.dumps(raw)
+    assert cfg.backend["type"] == "kortex" and cfg.limits["max_motion_duration_s"] <= 30
+    assert cfg.speed_scale * cfg.limits["velocity_scale"] <= 0.25  # a reduced-speed first run
+    gen3 = rig.arm()
+    backend = make_backend(cfg.backend, None, cfg)
+    rig.backends.append(backend)
+    assert backend.execution == "trajectory" and gen3.sessions_created == {"tcp": 1, "udp": 1}
