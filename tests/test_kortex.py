@@ -638,3 +638,24 @@ def test_the_kortex_deploy_config_has_no_credentials_and_drives_the_arm(rig):
     backend = make_backend(cfg.backend, None, cfg)
     rig.backends.append(backend)
     assert backend.execution == "trajectory" and gen3.sessions_created == {"tcp": 1, "udp": 1}
+
+
+def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
+    from services.arm.kortex import KortexError
+
+    gen3 = rig.arm()
+    b = rig.backend(gen3, setup_timeout_ms=300, reconnect_min_s=0.2, reconnect_max_s=1.0)
+    ctl = ArmController(b, kin)
+    q0 = b.read().q_rad
+    gen3.link_down("tcp")
+    with pytest.raises(Exception):
+        ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
+    with pytest.raises(KortexError, match="down"):  # while it is down: refused, nothing moves
+        ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
+    assert not gen3.moving
+    gen3.link_up("tcp")
+    time.sleep(1.1)  # past the back-off
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
+    assert rep.completed, rep.reason
+    assert gen3.sessions_created["tcp"] == 2 and gen3.servoing_mode == 2
+    _assert_stopped_after(gen3, time.monotonic() - 1.0)

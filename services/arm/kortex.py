@@ -532,6 +532,8 @@ class KortexArm(ArmBackend):
                     problems.append(f"{what}: {type(exc).__name__}: {exc}")
         if problems:
             log.error("stopping the arm at %s: %s", self.ip, "; ".join(problems))
+        else:
+            self._control_failures = 0
         return "; ".join(p for p in problems if p.startswith("Stop"))
 
     def halt(self) -> None:
@@ -591,6 +593,7 @@ class KortexArm(ArmBackend):
                 self._call_failed(exc)
                 raise
             self._dm_armed, self._dm_fed = moving, self.clock()
+            self._control_failures = 0
         return True
 
     def _deadman_loop(self) -> None:
@@ -631,6 +634,8 @@ class KortexArm(ArmBackend):
     def execute_trajectory(self, request: TrajectoryRequest, poll) -> TrajectoryOutcome:
         """See ArmBackend.execute_trajectory. Zero speeds and Stop after it, however it ends."""
         self._ensure_tcp()
+        with self._send_lock:
+            self._dm_tripped = False  # a new motion: speed commands are allowed again
         try:
             if self.execution == "speeds":
                 return self._execute_speeds(request, poll)
@@ -646,8 +651,6 @@ class KortexArm(ArmBackend):
         traj, cap = request.trajectory, np.asarray(request.velocity_cap_rad_s, dtype=float)
         period, tol = request.period_s, self.limits.position_tolerance_rad
         duration = traj.duration_s
-        with self._send_lock:
-            self._dm_tripped = False
         t0 = self.clock()
         ticks = 0
         while True:
