@@ -659,3 +659,16 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
     assert rep.completed, rep.reason
     assert gen3.sessions_created["tcp"] == 2 and gen3.servoing_mode == 2
     _assert_stopped_after(gen3, time.monotonic() - 1.0)
+
+
+def test_stale_feedback_is_reported_on_the_errors_key(rig, tmp_path):
+    svc, gen3 = _service(rig, tmp_path)
+    try:
+        svc.step()
+        assert not any("feedback is" in m for m in svc.bus.errors)
+        gen3.freeze_feedback()
+        time.sleep(0.2)
+        svc.step()
+        assert any("arm feedback is" in m and "ms old" in m for m in svc.bus.errors), svc.bus.errors
+    finally:
+        svc.close()

@@ -154,8 +154,8 @@ class _Link:
         sdk = self.sdk
         self.transport = sdk.UDPTransport() if self.udp else sdk.TCPTransport()
         self.router = sdk.RouterClient(self.transport, self._on_router_error)
-        self.transport.connect(self.ip, self.port)
         try:
+            self.transport.connect(self.ip, self.port)
             username, password = credentials()
             info = sdk.Session_pb2.CreateSessionInfo()
             info.username = username
@@ -268,7 +268,7 @@ class KortexArm(ArmBackend):
         self._state_lock = threading.Lock()
         self._latest: MeasuredState | None = None
         self._fault = ""
-        self._frame_id = None
+        self._last_frame = None
         self._unwrap = JointUnwrapper()
         self._monitor = StateMonitor(self.vmax, self.limits)
         self.feedback_frames = self.feedback_errors = self.feedback_stale_frames = 0
@@ -445,11 +445,14 @@ class KortexArm(ArmBackend):
     def _on_feedback(self, fb, t_s: float) -> None:
         """One cyclic frame: degrees (0…360) → unwrapped radians, the arm's own fault flags, the gripper, and
         the per-sample plausibility check (jumps between frames the control loop never reads count too)."""
-        if fb.frame_id == self._frame_id:
-            self.feedback_stale_frames += 1
-            return  # the same frame again: nothing new was measured
-        self._frame_id = fb.frame_id
         acts = list(fb.actuators)
+        # The same frame again (same id, bit-identical readings, torques included, which are never still on a
+        # powered arm): nothing new was measured, so the reading keeps its old time and ages.
+        signature = (fb.frame_id, tuple((a.position, a.velocity, a.torque) for a in acts))
+        if signature == self._last_frame:
+            self.feedback_stale_frames += 1
+            return
+        self._last_frame = signature
         if len(acts) != N_JOINTS:
             with self._state_lock:
                 self._fault = self._fault or f"feedback has {len(acts)} actuators, not {N_JOINTS}"
