@@ -514,7 +514,9 @@ def test_a_fault_reported_by_the_arm_latches_the_estop_and_goes_to_the_errors_ke
         for _ in range(3):
             svc.step()
         assert svc.ctl.estop.engaged and svc.ctl.estop.source == "arm"
-        assert any("fault reported by the arm" in m and "EMERGENCY_LINE_ACTIVATED" in m for m in svc.bus.errors)
+        reports = [m for m in svc.bus.errors if "fault reported by the arm" in m]
+        assert "EMERGENCY_LINE_ACTIVATED" in reports[0] and "e-stop latched" in reports[0]
+        assert len(reports) == len(set(reports))  # each fault once (our ApplyEmergencyStop adds one more bit)
         assert any(e[1].TYPE == "safety_event" and e[1].source == "arm" for e in svc.bus.published)
         # Clearing while the hardware e-stop is still pressed: refused, still latched.
         reply = svc._on_operator("clear-estop", "operator (test)")

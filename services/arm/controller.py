@@ -94,11 +94,12 @@ class ArmController:
     def _note_arm_fault(self, fault: str) -> None:
         """A fault or hardware e-stop the arm reports latches the e-stop once, when it appears. The state is
         still believed (the arm says what is wrong, it does not contradict itself)."""
-        if fault and not self.arm_fault:
+        appeared = bool(fault) and not self.arm_fault
+        self.arm_fault = fault
+        if appeared:
             log.error("the arm reports a fault: %s", fault)
             if not self.estop.engaged:
                 self.estop.engage(f"the arm reports: {fault}", "arm")
-        self.arm_fault = fault
 
     def _trusted_state(self) -> MeasuredState:
         s = self.measure()
