@@ -374,7 +374,7 @@ def test_a_backend_failure_mid_motion_stops_the_arm_and_the_service_goes_on(arm_
         bus.callback("k", ArmCommand(rig="r", seq=1, stamp_ns=time.time_ns(), kind="joint_position",
                                      joint_positions=q1))
         service.step()
-        assert any("arm control failed: ConnectionError" in e for e in bus.errors), bus.errors
+        assert any("joint_position failed: ConnectionError" in e for e in bus.errors), bus.errors
         assert backend.holds and backend.holds[-1] is not None  # stopped at a checked configuration
         world.step(1.0)
         s = world.arm_state()
