@@ -9,6 +9,7 @@ masks: bus            # bus: InstanceMasks messages (sim-oracle, extraction work
 features: color       # color: fused RGB as descriptors; or {type: classical} / {type: dinov2, weights: DIR}
 max_instances: 64     # distinct instance ids per frame set (union over cameras); more is reported, not fused
 max_depth_m: 3.0      # depth beyond this (metres) counts as none; a set with no depth left is reported
+max_image_pixels: 2073600   # frames and masks above H·W = 1920×1080 are refused before they are stored
 bus:
   mode: peer
   listen: ["tcp/127.0.0.1:0"]

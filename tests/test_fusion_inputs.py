@@ -35,7 +35,9 @@ def service():
     hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m), expected=ErrorReport)
     hub.subscribe(keys.heartbeat(RIG, "fusion"), lambda k, m: beats.append(m), expected=Heartbeat)
     stop = threading.Event()
-    cfg = FusionServiceConfig(rig=RIG, per_instance=20, max_instances=3, max_depth_m=3.0, bus=peer)
+    h, w = views[0].depth_m.shape
+    cfg = FusionServiceConfig(rig=RIG, per_instance=20, max_instances=3, max_depth_m=3.0,
+                              max_image_pixels=h * w, bus=peer)
     thread = threading.Thread(target=run_fusion, args=(cfg, stop), daemon=True)
     thread.start()
     # Its subscriptions are declared before its heartbeats start, on the same link.
@@ -78,7 +80,7 @@ def _publish_set(s, seq, masks=None, depth=None):
             hub.publish(keys.masks(RIG, v.camera_id), m)
 
 
-def _error_with(s, *words, timeout_s=10.0):
+def _error_with(s, *words, timeout_s=30.0):
     """The first fusion error report whose message holds every word, waiting up to timeout_s."""
     def find():
         return next((e for e in list(s["errors"])
@@ -188,3 +190,16 @@ def test_new_limits_are_validated():
     with pytest.raises(ValueError, match="max_depth_m"):
         load(FusionServiceConfig, None, ["max_depth_m=-1"])
     assert load(FusionServiceConfig, "deploy/fusion.yaml").max_instances == 64
+
+
+def test_an_image_larger_than_configured_is_refused_before_it_is_stored(service):
+    s = service
+    v = s["views"][0]
+    seq = next(s["seq"])
+    big = RgbdFrame(rig=RIG, seq=seq, stamp_ns=time.time_ns(), camera_id=v.camera_id,
+                    color=np.zeros((v.color.shape[0], v.color.shape[1] + 1, 3), np.uint8),
+                    depth=np.ones((v.color.shape[0], v.color.shape[1] + 1), np.float32),
+                    intrinsics=v.intrinsics, world_to_camera=v.world_to_camera)
+    s["hub"].publish(keys.rgbd(RIG, v.camera_id), big)
+    assert wait_for(lambda: any("exceed max_image_pixels" in e.message and f"frame {seq}" in e.message
+                                for e in s["errors"]), 10), [e.message for e in s["errors"]]

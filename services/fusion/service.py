@@ -43,6 +43,9 @@ class FusionServiceConfig:
     max_instances: int = 64
     # Depth beyond this range (metres along the optical axis) is treated as no depth.
     max_depth_m: float = 3.0
+    # Largest image (H·W pixels) a frame or mask may have; larger ones are refused before they are stored,
+    # so cameras × pending sets × this bounds what the service holds (default: 1080p).
+    max_image_pixels: int = 1920 * 1080
     max_sets: int = 0  # 0 = run until stopped
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
@@ -56,6 +59,17 @@ class FusionServiceConfig:
             raise ValueError(f"max_instances must be at least 1, got {self.max_instances}")
         if not (np.isfinite(self.max_depth_m) and self.max_depth_m > 0):
             raise ValueError(f"max_depth_m must be positive and finite, got {self.max_depth_m}")
+        if self.max_image_pixels < 1:
+            raise ValueError(f"max_image_pixels must be at least 1, got {self.max_image_pixels}")
+
+
+def oversized(cfg: FusionServiceConfig, what: str, hw: tuple) -> str | None:
+    """Why an image of shape hw (H, W, ...) may not enter the service, or None."""
+    pixels = int(hw[0]) * int(hw[1])
+    if pixels > cfg.max_image_pixels:
+        return (f"{what}: {hw[0]}×{hw[1]} = {pixels} pixels exceed max_image_pixels={cfg.max_image_pixels}; "
+                f"refused")
+    return None
 
 
 @dataclasses.dataclass
@@ -187,9 +201,18 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
     assembler = FrameSetAssembler(cfg.cameras, ("rgbd", "masks") if cfg.masks == "bus" else ("rgbd",))
 
     def on_rgbd(key, msg: RgbdFrame):
+        problem = oversized(cfg, f"camera {msg.camera_id} frame {msg.seq}", msg.color.shape)
+        if problem:
+            bus.report_error(key, problem)
+            return
         assembler.add(msg.seq, msg.camera_id, "rgbd", msg)
 
     def on_masks(key, msg: InstanceMasks):
+        shape = msg.label_map.shape if msg.label_map is not None else msg.probs.shape[1:]
+        problem = oversized(cfg, f"camera {msg.camera_id} masks {msg.frame_seq}", shape)
+        if problem:
+            bus.report_error(key, problem)
+            return
         assembler.add(msg.frame_seq, msg.camera_id, "masks", msg)
 
     bus.subscribe(keys.all_rgbd(cfg.rig), on_rgbd, expected=RgbdFrame)
