@@ -1,0 +1,173 @@
+"""The task cost (paper Eq. 10): keypoints projected into a reference camera, compared with their goal pixels.
+
+c(s) = Σ_j c_j ‖π(K′(R′ s_j + t′)) − g_j‖² / Σ_j c_j, in pixels². s_j are current or predicted keypoints
+(world frame, metres), g_j their goal-image pixels from Eq. 9 (`shared.core.correspondence`), c_j their
+confidences, K′ (3, 3) the approximate intrinsics and T′ = [R′ | t′] (4, 4) the approximate **world→camera**
+extrinsics of the camera the goal image was taken from. Dividing by Σ c_j (the paper sums) keeps the cost in
+pixels² whatever the number of keypoints, so a tolerance in pixels means the same for every goal; the
+minimiser is the same.
+
+A keypoint closer to the camera plane than `z_min_m` (or behind it) has no meaningful projection; its
+residual is replaced by `behind_penalty_px`² (the squared image diagonal by default) growing with how far
+behind it is, so that a sampling planner is steered in front of the camera instead of being rewarded by the
+mirrored projection.
+
+Compositional goals (`GoalSequence`): several goal images, each a stage with its own cost; the active stage
+advances when its RMS error falls below the tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def project(points: np.ndarray, intrinsics: np.ndarray, world_to_camera: np.ndarray,
+            z_min_m: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """points (..., 3) world metres → pixels (..., 2) (u right, v down) and camera depth z (...,) in
+    metres, through `world_to_camera` (4, 4, world→camera, OpenCV axes: z forward) and `intrinsics`
+    (3, 3). Depths below z_min_m are clamped for the division only; callers mask them with z."""
+    pts = np.asarray(points, dtype=np.float64)
+    rot, t = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    cam = pts @ rot.T + t
+    z = cam[..., 2]
+    zc = np.maximum(z, z_min_m)
+    u = intrinsics[0, 0] * cam[..., 0] / zc + intrinsics[0, 1] * cam[..., 1] / zc + intrinsics[0, 2]
+    v = intrinsics[1, 1] * cam[..., 1] / zc + intrinsics[1, 2]
+    return np.stack([u, v], -1), z
+
+
+@dataclass
+class ReprojectionCost:
+    """Eq. 10 for one goal image.
+
+    intrinsics (3, 3) K′ and world_to_camera (4, 4) T′ (world→camera) of the reference camera; goal_uv
+    (N, 2) goal pixels and weights (N,) ≥ 0 (confidences) of the N keypoints, in the keypoints' order;
+    image_hw (H, W) of the goal image (for the default behind-camera penalty).
+    """
+
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+    goal_uv: np.ndarray
+    weights: np.ndarray
+    image_hw: tuple = (480, 640)
+    z_min_m: float = 0.01
+    behind_penalty_px: float | None = None
+
+    def __post_init__(self):
+        self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
+        self.world_to_camera = np.asarray(self.world_to_camera, dtype=np.float64)
+        self.goal_uv = np.asarray(self.goal_uv, dtype=np.float64)
+        self.weights = np.asarray(self.weights, dtype=np.float64)
+        n = len(self.goal_uv)
+        if self.intrinsics.shape != (3, 3) or self.world_to_camera.shape != (4, 4):
+            raise ValueError("intrinsics must be (3, 3) and world_to_camera (4, 4)")
+        if self.goal_uv.shape != (n, 2) or self.weights.shape != (n,):
+            raise ValueError(f"goal_uv must be (N, 2) and weights (N,), got {self.goal_uv.shape}, "
+                             f"{self.weights.shape}")
+        if not (np.isfinite(self.goal_uv).all() and np.isfinite(self.weights).all()) or (self.weights < 0).any():
+            raise ValueError("goal pixels and weights must be finite, weights ≥ 0")
+        if self.behind_penalty_px is None:
+            self.behind_penalty_px = float(np.hypot(*self.image_hw))
+
+    @property
+    def num_points(self) -> int:
+        return len(self.goal_uv)
+
+    @classmethod
+    def from_features(cls, goal_feats: np.ndarray, keypoint_feats: np.ndarray, intrinsics: np.ndarray,
+                      world_to_camera: np.ndarray, image_hw: tuple, instance: np.ndarray | None = None,
+                      instance_masks: dict | None = None, s: float = 0.5, spread_scale_px: float = 10.0,
+                      **kwargs) -> "ReprojectionCost":
+        """The cost of a goal image from its feature map (h, w, C) and the keypoints' features (N, C):
+        Eq. 9 per keypoint (restricted to its instance's goal mask, see `goal_correspondences`) gives the
+        goal pixels and confidences."""
+        from shared.core.correspondence import goal_correspondences
+
+        corr = goal_correspondences(goal_feats, keypoint_feats, image_hw, instance, instance_masks, s,
+                                    spread_scale_px)
+        return cls(intrinsics, world_to_camera, corr.uv, corr.confidence, tuple(image_hw), **kwargs)
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        """points (..., N, 3) world metres → squared pixel residuals (..., N), unweighted, with the
+        behind-camera penalty where a point's camera depth is below z_min_m."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape[-2:] != (self.num_points, 3):
+            raise ValueError(f"points must be (..., {self.num_points}, 3), got {points.shape}")
+        uv, z = project(points, self.intrinsics, self.world_to_camera, self.z_min_m)
+        r2 = ((uv - self.goal_uv) ** 2).sum(-1)
+        behind = z < self.z_min_m
+        if behind.any():
+            # Grows with the distance behind the plane (per 10 cm), so there is always a way forward.
+            pen = self.behind_penalty_px ** 2 * (1.0 + (self.z_min_m - z) / 0.1)
+            r2 = np.where(behind, pen, r2)
+        return r2
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """points (..., N, 3) world metres → cost (...,) px², the confidence-weighted mean squared
+        reprojection error; 0 when every weight is 0 (nothing in this goal to reach)."""
+        total = self.weights.sum()
+        if total <= 0:
+            return np.zeros(np.asarray(points).shape[:-2])
+        return (self.residuals(points) * self.weights).sum(-1) / total
+
+    def rms_px(self, points: np.ndarray) -> np.ndarray:
+        """The cost as an RMS pixel error (...,)."""
+        return np.sqrt(self(points))
+
+    def instance_costs(self, points: np.ndarray, instance: np.ndarray) -> dict:
+        """Per instance index k: (weighted mean px² over k's keypoints, k's share Σ_k c_j of the weights).
+        points (N, 3) world; instance (N,)."""
+        r2 = self.residuals(points)
+        out = {}
+        for k in np.unique(instance):
+            sel = instance == k
+            wk = self.weights[sel].sum()
+            out[int(k)] = (float((r2[sel] * self.weights[sel]).sum() / wk) if wk > 0 else 0.0, float(wk))
+        return out
+
+    def subset(self, index: np.ndarray) -> "ReprojectionCost":
+        """The cost restricted to keypoints `index` (a bool mask (N,) or indices), in that order."""
+        return ReprojectionCost(self.intrinsics, self.world_to_camera, self.goal_uv[index], self.weights[index],
+                                self.image_hw, self.z_min_m, self.behind_penalty_px)
+
+
+@dataclass
+class GoalSequence:
+    """Compositional goals: stages (ReprojectionCost, one per goal image, all over the same N keypoints)
+    reached in order. `update(points)` advances past every stage whose RMS error is ≤ tolerance_px
+    (a stage that is already met when reached is skipped) and returns the active stage's cost; `done` is
+    true once the last stage is met. A keypoint that a stage's goal image does not show has weight 0 there."""
+
+    stages: list
+    tolerance_px: float = 6.0
+    index: int = 0
+    history: list = field(default_factory=list)  # (stage index, RMS px) of every update
+
+    def __post_init__(self):
+        if not self.stages:
+            raise ValueError("a goal sequence needs at least one stage")
+        n = {s.num_points for s in self.stages}
+        if len(n) != 1:
+            raise ValueError(f"every stage must cover the same keypoints, got sizes {sorted(n)}")
+        if self.tolerance_px <= 0:
+            raise ValueError("tolerance_px must be > 0")
+
+    @property
+    def active(self) -> ReprojectionCost:
+        return self.stages[self.index]
+
+    def met(self, points: np.ndarray, stage: int | None = None) -> bool:
+        cost = self.stages[self.index if stage is None else stage]
+        return bool(cost.rms_px(points) <= self.tolerance_px)
+
+    def update(self, points: np.ndarray) -> ReprojectionCost:
+        """Advance past the met stages for the keypoints now (N, 3) world; returns the active cost."""
+        while self.index < len(self.stages) - 1 and self.met(points):
+            self.index += 1
+        self.history.append((self.index, float(self.active.rms_px(points))))
+        return self.active
+
+    def done(self, points: np.ndarray) -> bool:
+        return self.index == len(self.stages) - 1 and self.met(points)
