@@ -1,0 +1,326 @@
+"""Goal-image correspondence (Eq. 9), the task cost (Eq. 10), rigid dynamics, rigid alignment and the MPC
+planner with its safety layer."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.core.correspondence import correspond, goal_correspondences, heatmap, mask_to_cells
+from shared.core.dynamics import PushConfig, RigidPickPlace, RigidPush, planar_matrix
+from shared.core.objective import GoalSequence, ReprojectionCost, project
+from shared.core.planning import (ACTION_PICK_PLACE, ACTION_PUSH, Planner, PlannerConfig, decode_action, kabsch,
+                                  pose_to_vec, ransac_rigid, top_down_pose, vec_to_pose)
+from shared.core.synth import look_at
+
+K_REF = np.array([[461.0, 0, 319.5], [0, 461.0, 239.5], [0, 0, 1]])
+T_REF = look_at((0.4, -0.05, 0.7), (0.02, 0.0, 0.0))  # world→camera, the simulator's reference view
+HOME_Q = np.array((0.0, 0.35, math.pi, -2.2, 0.0, -1.0, math.pi / 2))
+
+
+def box_keypoints(centre_xy, half, n=100, seed=0):
+    """n points on the surface of an upright box standing on the table (world metres)."""
+    rng = np.random.default_rng(seed)
+    half = np.asarray(half, float)
+    pts = rng.uniform(-1, 1, (n, 3)) * half
+    face = rng.integers(0, 3, n)
+    pts[np.arange(n), face] = rng.choice([-1.0, 1.0], n) * half[face]
+    return pts + [centre_xy[0], centre_xy[1], half[2]]
+
+
+def goal_cost(points, tf, weights=None):
+    """The Eq. 10 cost of the goal `points` moved by tf (4, 4, world), seen by the reference camera."""
+    uv, _ = project(points @ tf[:3, :3].T + tf[:3, 3], K_REF, T_REF)
+    return ReprojectionCost(K_REF, T_REF, uv, np.ones(len(uv)) if weights is None else weights)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    from shared.robot.kinematics import Gen3Kinematics
+    from shared.robot.mount import ArmMount
+    from shared.robot.safety import SafetyMonitor
+
+    kin = Gen3Kinematics(mount=ArmMount())
+    return kin, SafetyMonitor(kin)
+
+
+def assert_safe(kin, monitor, result, planner):
+    """Every pose of every emitted action passes check_pose, is reached by IK in sequence and passes
+    check_configuration: the check the planner claims, redone independently."""
+    q = HOME_Q
+    for row in result.actions:
+        _, first, second = decode_action(row, kin.mount)
+        poses = (planner.pick_place_poses(first, second) if result.action_type == ACTION_PICK_PLACE
+                 else planner.push_poses(first, second))
+        for pose in poses:
+            monitor.check_pose(pose)
+            ik = kin.ik(pose, q)
+            assert ik.success, ik.message
+            monitor.check_configuration(ik.q)
+            q = ik.q
+
+
+# -- correspondence (Eq. 9) -------------------------------------------------------------------------------------
+def test_unique_features_return_the_true_pixel():
+    rng = np.random.default_rng(0)
+    h, w, c = 12, 16, 32
+    feats = rng.normal(size=(h, w, c)).astype(np.float32) * 3  # distinct cells, distances ~ 24 apart
+    cells = [(0, 0), (5, 7), (11, 15), (3, 12)]
+    query = np.stack([feats[r, q] for r, q in cells])
+    uv, peak = correspond(feats, query, (120, 160), s=5.0)
+    true = np.array([[q * 159 / 15, r * 119 / 11] for r, q in cells])
+    np.testing.assert_allclose(uv, true, atol=0.05)
+    corr = goal_correspondences(feats, query, (120, 160), s=5.0)
+    assert (corr.confidence > 0.99).all() and (corr.spread_px < 0.5).all() and (peak > 0.99).all()
+
+
+def test_heatmap_sharpens_as_s_grows():
+    rng = np.random.default_rng(1)
+    feats = rng.normal(size=(10, 10, 8)).astype(np.float32)
+    query = feats[4, 6][None] + rng.normal(0, 0.3, (1, 8)).astype(np.float32)
+    peaks, spreads, entropies = [], [], []
+    for s in (0.25, 1.0, 4.0, 16.0):
+        hm = heatmap(feats, query, s)[0]
+        assert hm.sum() == pytest.approx(1.0, abs=1e-5)
+        peaks.append(hm.max())
+        entropies.append(float(-(hm * np.log(hm + 1e-30)).sum()))
+        spreads.append(goal_correspondences(feats, query, (100, 100), s=s).spread_px[0])
+    assert np.all(np.diff(peaks) > 0) and np.all(np.diff(entropies) < 0) and np.all(np.diff(spreads) < 0)
+    assert np.unravel_index(heatmap(feats, query, 16.0)[0].argmax(), (10, 10)) == (4, 6)
+
+
+def test_masks_restrict_the_heatmap_to_the_instance():
+    rng = np.random.default_rng(2)
+    h, w = 10, 20
+    feats = rng.normal(size=(h, w, 16)).astype(np.float32)
+    feats[5, 15] = feats[5, 3]  # the same feature on two instances: unmasked, the answer is split between them
+    query = feats[5, 3][None]
+    image_hw = (100, 200)
+    free = goal_correspondences(feats, query, image_hw, s=5.0)
+    left = np.zeros(image_hw, bool)
+    left[:, :100] = True
+    right = ~left
+    a = goal_correspondences(feats, query, image_hw, np.array([1]), {1: left}, s=5.0)
+    b = goal_correspondences(feats, query, image_hw, np.array([1]), {1: right}, s=5.0)
+    u_left, u_right = 3 * 199 / 19, 15 * 199 / 19
+    assert u_left + 20 < free.uv[0, 0] < u_right - 20  # a blend of both, wrong for either
+    assert abs(a.uv[0, 0] - u_left) < 0.5 and abs(b.uv[0, 0] - u_right) < 0.5
+    assert a.confidence[0] > 0.99 > free.confidence[0]
+    cells = mask_to_cells(left, (h, w))
+    assert heatmap(feats, query, 5.0, cells)[0][~cells].max() == 0.0
+    empty = goal_correspondences(feats, query, image_hw, np.array([1]), {1: np.zeros(image_hw, bool)})
+    assert empty.confidence[0] == 0.0  # an instance the goal image does not show weighs nothing
+    thin = np.zeros(image_hw, bool)
+    thin[:, 57] = True  # one pixel wide, between two cell columns (52.4 and 62.8 px)
+    assert mask_to_cells(thin, (h, w)).any()
+
+
+# -- the task cost (Eq. 10) ---------------------------------------------------------------------------------------
+def test_cost_is_zero_at_the_goal_and_grows_with_displacement():
+    pts = box_keypoints((0.05, 0.0), (0.03, 0.02, 0.02))
+    cost = goal_cost(pts, np.eye(4))
+    assert cost(pts) == pytest.approx(0.0, abs=1e-12)
+    shifted = [cost(pts + [d, 0.0, 0.0]) for d in (0.005, 0.01, 0.02, 0.04, 0.08)]
+    assert np.all(np.diff(shifted) > 0) and shifted[0] > 0
+    batch = np.stack([pts, pts + [0.0, 0.02, 0.0]])
+    np.testing.assert_allclose(cost(batch), [cost(pts), cost(pts + [0.0, 0.02, 0.0])])
+    # Confidence weighting: a point with weight 0 does not count.
+    w = np.ones(len(pts))
+    w[0] = 0.0
+    weighted = ReprojectionCost(K_REF, T_REF, cost.goal_uv, w)
+    moved = pts.copy()
+    moved[0] += [0.3, 0.3, 0.0]
+    assert weighted(moved) == pytest.approx(0.0, abs=1e-12) and cost(moved) > 0
+    # Behind the camera: penalised above anything in view, more the further behind.
+    cam_to_world = np.linalg.inv(T_REF)
+    behind = [pts.copy(), pts.copy()]
+    behind[0][0] = cam_to_world[:3, :3] @ [0, 0, -0.05] + cam_to_world[:3, 3]
+    behind[1][0] = cam_to_world[:3, :3] @ [0, 0, -0.5] + cam_to_world[:3, 3]
+    r0, r1 = cost.residuals(behind[0])[0], cost.residuals(behind[1])[0]
+    assert r1 > r0 >= 800.0 ** 2
+
+
+def test_goal_sequence_advances_when_a_stage_is_met():
+    pts = box_keypoints((0.0, 0.0), (0.03, 0.02, 0.02))
+    first = goal_cost(pts, planar_matrix(np.array([0.0]), np.array([[0.05, 0.0]]), np.zeros((1, 2)))[0])
+    second = goal_cost(pts, planar_matrix(np.array([0.0]), np.array([[0.05, 0.08]]), np.zeros((1, 2)))[0])
+    seq = GoalSequence([first, second], tolerance_px=2.0)
+    assert seq.update(pts) is first and seq.index == 0
+    at_first = pts + [0.05, 0.0, 0.0]
+    assert seq.update(at_first) is second and seq.index == 1 and not seq.done(at_first)
+    assert seq.done(pts + [0.05, 0.08, 0.0])
+
+
+# -- rigid alignment ------------------------------------------------------------------------------------------------
+def test_kabsch_with_ransac_recovers_a_transform_despite_outliers():
+    rng = np.random.default_rng(3)
+    src = rng.uniform(-0.1, 0.1, (80, 3))
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    ang = 0.7
+    kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
+    t = np.array([0.05, -0.02, 0.1])
+    dst = src @ rot.T + t + rng.normal(0, 0.001, src.shape)
+    bad = rng.choice(80, 24, replace=False)  # 30 % wrong correspondences
+    dst[bad] = rng.uniform(-0.2, 0.2, (24, 3))
+    r_plain, _ = kabsch(src, dst)
+    assert np.linalg.norm(r_plain - rot) > 0.05  # plain least squares is pulled off by the outliers
+    res = ransac_rigid(src, dst, threshold=0.01, iterations=300)
+    np.testing.assert_allclose(res.rotation, rot, atol=0.01)
+    np.testing.assert_allclose(res.translation, t, atol=0.002)
+    assert not res.inliers[bad].any() and res.inliers.sum() >= 50
+    # 2D, as the planner uses it.
+    a2 = src[:, :2]
+    r2 = np.array([[math.cos(1.0), -math.sin(1.0)], [math.sin(1.0), math.cos(1.0)]])
+    b2 = a2 @ r2.T + [0.1, 0.2]
+    b2[bad] += 0.3
+    res2 = ransac_rigid(a2, b2, threshold=0.005)
+    np.testing.assert_allclose(res2.rotation, r2, atol=1e-6)
+
+
+# -- dynamics ---------------------------------------------------------------------------------------------------
+def test_pick_place_moves_the_instance_by_the_grasp_to_place_transform():
+    a = box_keypoints((0.0, 0.0), (0.03, 0.02, 0.02), 50)
+    b = box_keypoints((0.2, 0.0), (0.02, 0.02, 0.02), 50, seed=1)
+    pts, inst = np.vstack([a, b]), np.repeat([1, 2], 50)
+    grasp = top_down_pose([0.0, 0.0, 0.02], 0.0)
+    place = top_down_pose([0.1, -0.1, 0.02], 0.6)
+    out = RigidPickPlace().predict(pts, inst, [1], grasp[None], place[None])[0]
+    motion = place @ np.linalg.inv(grasp)
+    np.testing.assert_allclose(out[:50], a @ motion[:3, :3].T + motion[:3, 3], atol=1e-12)
+    np.testing.assert_array_equal(out[50:], b)
+    # Placed higher than grasped, it settles back onto the table.
+    raised = place.copy()
+    raised[2, 3] += 0.05
+    high = RigidPickPlace().predict(pts, inst, [1], grasp[None], raised[None])[0]
+    assert high[:50, 2].min() == pytest.approx(a[:, 2].min())
+
+
+def test_push_dynamics_moves_points_as_documented():
+    grid = np.stack(np.meshgrid(np.linspace(-0.03, 0.03, 7), np.linspace(-0.02, 0.02, 5)), -1).reshape(-1, 2)
+    box = np.c_[grid, np.full(len(grid), 0.02)]
+    far = box + [0.0, 0.3, 0.0]
+    pts, inst = np.vstack([box, far]), np.repeat([1, 2], len(box))
+    model = RigidPush(PushConfig())
+    depth = model.cfg.depth_m
+    starts = np.array([[-0.08, 0.0], [-0.08, 0.015], [-0.08, -0.015], [-0.08, 0.12], [0.0, 0.0]])
+    out = model.predict(pts, inst, starts, starts + [0.15, 0.0])
+    # Centred: translated until its back face is at the pusher's final front, no rotation.
+    shift = (0.07 + depth / 2) - (-0.03)
+    np.testing.assert_allclose(out[0, :len(box)], box + [shift, 0, 0], atol=1e-9)
+    # Off centre: pushed on its +y side it turns clockwise (the far side leads), on its −y side mirrored.
+    def heading(p):
+        v = p[-1, :2] - p[0, :2]
+        return math.atan2(v[1], v[0]) - math.atan2(0.04, 0.06)
+    assert heading(out[1, :len(box)]) < -0.05 and heading(out[2, :len(box)]) > 0.05
+    assert heading(out[1, :len(box)]) == pytest.approx(-heading(out[2, :len(box)]), abs=1e-9)
+    # Nothing ahead of the front's band stays where it is; heights never change; instances do not interact.
+    np.testing.assert_array_equal(out[3], pts)
+    np.testing.assert_array_equal(out[:, len(box):], np.broadcast_to(far, (5, *far.shape)))
+    np.testing.assert_array_equal(out[..., 2], np.broadcast_to(pts[:, 2], out.shape[:2]))
+    # A stroke that starts on top of the box is flagged.
+    assert model.landed.tolist() == [False, False, False, False, True]
+
+
+# -- the planner --------------------------------------------------------------------------------------------------
+def test_planner_recovers_a_known_planar_transform(arm):
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    pivot = pts[:, :2].mean(0)
+    true = planar_matrix(np.array([0.5]), np.array([[0.08, -0.12]]), pivot[None])[0]
+    cost = goal_cost(pts, true)
+    rng = np.random.default_rng(4)
+    bad = rng.choice(len(pts), 20, replace=False)  # 20 % wrong correspondences, fully confident
+    cost.goal_uv[bad] = rng.uniform([0, 0], [640, 480], (20, 2))
+    planner = Planner(kin, monitor, PlannerConfig(seed=0))
+    res = planner.plan(pts, np.ones(len(pts), int), cost, HOME_Q)
+    assert res.status == "action" and res.action_type == ACTION_PICK_PLACE and len(res.actions) == 1
+    k, grasp, place = decode_action(res.actions[0], kin.mount)
+    assert k == 1
+    np.testing.assert_allclose(res.world_poses[0, 0], grasp, atol=1e-9)  # base-frame encoding round trip
+    motion = place @ np.linalg.inv(grasp)
+    assert math.degrees(abs(math.atan2(motion[1, 0], motion[0, 0]) - 0.5)) < 1.0
+    moved = pts @ motion[:3, :3].T + motion[:3, 3]
+    goal_pts = pts @ true[:3, :3].T + true[:3, 3]
+    assert np.abs(moved - goal_pts).max() < 0.003
+    np.testing.assert_allclose(res.predicted_points[0], moved, atol=1e-9)
+    assert_safe(kin, monitor, res, planner)
+    # Replanning from the predicted (executed) state: the inlier correspondences are met.
+    inl = np.ones(len(pts), bool)
+    inl[bad] = False
+    assert cost.subset(inl).rms_px(moved[inl]) < 1.0
+
+
+def test_planner_pushes_towards_the_goal(arm):
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    cost = goal_cost(pts, planar_matrix(np.array([0.0]), np.array([[0.08, 0.0]]), np.zeros((1, 2)))[0])
+    planner = Planner(kin, monitor, PlannerConfig(mode="push", seed=0))
+    res = planner.plan(pts, np.ones(len(pts), int), cost, HOME_Q)
+    assert res.status == "action" and res.action_type == ACTION_PUSH
+    assert math.sqrt(res.predicted_costs[-1]) < 0.2 * math.sqrt(res.cost)
+    _, start, end = decode_action(res.actions[0], kin.mount)
+    d = end[:2, 3] - start[:2, 3]
+    assert abs(math.atan2(d[1], d[0])) < math.radians(30)  # pushed roughly along +x
+    assert start[0, 3] < pts[:, 0].min()  # from behind the box
+    assert_safe(kin, monitor, res, planner)
+
+
+def test_planner_is_done_at_the_goal(arm):
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    res = Planner(kin, monitor).plan(pts, np.ones(len(pts), int), goal_cost(pts, np.eye(4)), HOME_Q)
+    assert res.status == "done" and len(res.actions) == 0
+
+
+def test_unsafe_actions_are_never_emitted(arm):
+    """A goal out of the arm's reach, and a safety layer with a keep-out region the planner's screening does
+    not know: the planner emits a safe alternative or refuses, never an action the safety layer refuses."""
+    from shared.robot.safety import SafetyError, SafetyMonitor
+
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.0), (0.03, 0.02, 0.025))
+    inst = np.ones(len(pts), int)
+    far = goal_cost(pts, planar_matrix(np.array([0.0]), np.array([[0.9, 0.0]]), np.zeros((1, 2)))[0])
+    planner = Planner(kin, monitor)
+    res = planner.plan(pts, inst, far, HOME_Q)
+    assert res.status in ("action", "refused")
+    assert_safe(kin, monitor, res, planner)
+    for row in res.actions:
+        _, _, place = decode_action(row, kin.mount)
+        assert place[0, 3] < 0.5  # not at the goal (x ≈ 0.9), which is out of reach
+
+    class KeepOut(SafetyMonitor):
+        """No TCP target with y < −0.05 (a region the planner's screening does not model)."""
+
+        def check_pose(self, pose_world):
+            super().check_pose(pose_world)
+            if pose_world[1, 3] < -0.05:
+                raise SafetyError("keep-out region")
+
+    strict = KeepOut(kin)
+    target = goal_cost(pts, planar_matrix(np.array([0.3]), np.array([[0.0, -0.12]]), np.zeros((1, 2)))[0])
+    for mode in ("pick_place", "push"):
+        p = Planner(kin, strict, PlannerConfig(mode=mode, samples=32, iterations=3))
+        out = p.plan(pts, inst, target, HOME_Q)
+        assert out.status in ("action", "refused")
+        if out.status == "refused":
+            assert out.reason
+        assert_safe(kin, strict, out, p)
+        with pytest.raises(SafetyError):  # the optimum itself would have been refused
+            strict.check_pose(top_down_pose([0.0, -0.12, 0.03], 0.0))
+
+
+def test_plan_message_round_trip(arm):
+    from shared.codec import decode, encode
+
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    cost = goal_cost(pts, planar_matrix(np.array([0.2]), np.array([[0.05, 0.0]]), pts[:, :2].mean(0)[None])[0])
+    res = Planner(kin, monitor).plan(pts, np.ones(len(pts), int), cost, HOME_Q)
+    msg = decode(encode(res.to_message(rig="r", seq=3, stamp_ns=7)))
+    assert msg.action_type == ACTION_PICK_PLACE and msg.actions.shape == (1, 15)
+    np.testing.assert_allclose(msg.actions, res.actions)
+    assert msg.predicted_points.shape == (1, len(pts), 3)
+    np.testing.assert_allclose(vec_to_pose(pose_to_vec(res.world_poses[0, 1]))[:3, :3], res.world_poses[0, 1][:3, :3],
+                               atol=1e-12)
