@@ -296,6 +296,65 @@ def bench_consensus(views, segs, quick: bool = False) -> dict:
     return {"consensus_s": t_merge, "geometry_masks_s": t_geo, "consensus_fusion_keypoints_s": t_all}
 
 
+def bench_planning(quick: bool = False) -> dict:
+    """Planner ms per MPC step (one `Planner.plan` call: alignment, CEM, safety checks with IK) on a scene of
+    upright boxes of 100 keypoints each whose goal is a known planar motion, seen by the simulator's reference
+    camera: pick-and-place of 3 instances, and a 2-push horizon for one instance."""
+    from shared.core.dynamics import planar_matrix
+    from shared.core.objective import ReprojectionCost, project
+    from shared.core.planning import Planner, PlannerConfig
+    from shared.core.synth import look_at
+    from shared.robot.kinematics import Gen3Kinematics
+    from shared.robot.mount import ArmMount
+    from shared.robot.safety import SafetyMonitor
+
+    kin = Gen3Kinematics(mount=ArmMount())
+    monitor = SafetyMonitor(kin)
+    k_ref = np.array([[461.0, 0, 319.5], [0, 461.0, 239.5], [0, 0, 1]])
+    t_ref = look_at((0.4, -0.05, 0.7), (0.02, 0.0, 0.0))
+    home = np.array((0.0, 0.35, np.pi, -2.2, 0.0, -1.0, np.pi / 2))
+    rng = np.random.default_rng(0)
+
+    def box(centre, half, n=100):
+        pts = rng.uniform(-1, 1, (n, 3)) * half
+        face = rng.integers(0, 3, n)
+        pts[np.arange(n), face] = rng.choice([-1.0, 1.0], n) * np.asarray(half)[face]
+        return pts + [centre[0], centre[1], half[2]]
+
+    def scene(centres, motions):
+        pts, inst, goal = [], [], []
+        for k, (c, (th, tx, ty)) in enumerate(zip(centres, motions), start=1):
+            p = box(c, (0.025, 0.018, 0.025))
+            tf = planar_matrix(np.array([th]), np.array([[tx, ty]]), p[:, :2].mean(0)[None])[0]
+            pts.append(p)
+            inst.append(np.full(len(p), k))
+            goal.append(p @ tf[:3, :3].T + tf[:3, 3])
+        pts, inst, goal = np.vstack(pts), np.concatenate(inst), np.vstack(goal)
+        uv, _ = project(goal, k_ref, t_ref)
+        return pts, inst, ReprojectionCost(k_ref, t_ref, uv, np.ones(len(uv)))
+
+    out = {"keypoints_per_instance": 100}
+    repeats = 2 if quick else 5
+    cases = {"pick_place_3_instances": (PlannerConfig(mode="pick_place"),
+                                        scene([(-0.1, 0.15), (0.0, -0.1), (0.05, 0.1)],
+                                              [(0.6, 0.06, -0.08), (-0.4, -0.05, 0.06), (0.3, 0.05, 0.05)])),
+             "push_1_instance_horizon_2": (PlannerConfig(mode="push"), scene([(0.0, 0.1)], [(0.0, 0.07, -0.03)]))}
+    for name, (cfg, (pts, inst, cost)) in cases.items():
+        planner = Planner(kin, monitor, cfg)
+        planner.plan(pts, inst, cost, home)  # warm-up (imports, first IK)
+        times, res = [], None
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = planner.plan(pts, inst, cost, home)
+            times.append(time.perf_counter() - t0)
+        out[name] = {"ms_per_step_median": float(np.median(times)) * 1e3, "ms_per_step_min": min(times) * 1e3,
+                     "samples": cfg.samples, "iterations": cfg.iterations, "status": res.status,
+                     "actions": len(res.actions), "rms_px_now": float(np.sqrt(res.cost)),
+                     "rms_px_predicted": float(np.sqrt(res.predicted_costs[-1])) if len(res.predicted_costs)
+                     else None}
+    return out
+
+
 def run(suite: str, quick: bool = False) -> dict:
     results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
@@ -305,6 +364,8 @@ def run(suite: str, quick: bool = False) -> dict:
         results["sim"] = bench_sim(quick)
     if suite in ("perception", "all"):
         results["perception"] = bench_perception(quick)
+    if suite in ("planning", "all"):
+        results["planning"] = bench_planning(quick)
     return results
 
 
@@ -349,3 +410,13 @@ def print_results(results: dict) -> None:
         mc = per["mask_consensus"]
         print(f"masks: cross-view consensus {mc['consensus_s']:.3f} s, geometry backend {mc['geometry_masks_s']:.3f} s, "
               f"consensus + fusion + keypoints {mc['consensus_fusion_keypoints_s']:.3f} s per 4-view frame set")
+    pl = results.get("planning")
+    if pl:
+        print(f"\nplanning ({pl['keypoints_per_instance']} keypoints per instance, CEM, IK safety checks):")
+        for name, c in pl.items():
+            if not isinstance(c, dict):
+                continue
+            pred = f"{c['rms_px_predicted']:.1f}" if c["rms_px_predicted"] is not None else "n/a"
+            print(f"  {name}: {c['ms_per_step_median']:.0f} ms per MPC step (min {c['ms_per_step_min']:.0f}), "
+                  f"{c['samples']} samples × {c['iterations']} iterations, {c['actions']} actions, RMS "
+                  f"{c['rms_px_now']:.1f} → {pred} px predicted")
