@@ -104,6 +104,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", choices=sorted(SERVICES))
     p.add_argument("args", nargs=argparse.REMAINDER, help="--config FILE and --set key=value overrides")
 
+    p = sub.add_parser("eval", help="closed-loop episodes in the simulator, scored like the paper's Fig. 5")
+    p.add_argument("--task", action="append", choices=["rearrange", "push", "debris", "mug-upright"],
+                   help="repeat for several tasks (default rearrange and push)")
+    p.add_argument("--style", action="append", choices=["same", "other-instances", "color-shift", "sketch",
+                                                        "painterly"], help="goal styles (default same)")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--features", default="color", help="color (fused RGB) or a feature backend type")
+    p.add_argument("--weights", default=None, help="model directory for --features dinov2")
+    p.add_argument("--masks", choices=["sim-oracle", "geometry"], default="sim-oracle")
+    p.add_argument("--methods", default="d3fields,2d", help="comma-separated: d3fields (fused), 2d (baseline)")
+    p.add_argument("--max-actions", type=int, default=0, help="per episode (0: objects + 1)")
+    p.add_argument("--out", default="outputs/eval", help="folder for results.json and the bar chart fig5.png")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+
     p = sub.add_parser("arm", help="operator commands to the arm service on this host (local socket only)")
     p.add_argument("arm_command", choices=["clear-estop", "estop", "status"],
                    help="clear-estop re-arms the arm (it does not move it); estop engages; status reports")
@@ -117,6 +132,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     return parser
+
+
+def _evaluate(args) -> int:
+    """`d3f eval`: closed-loop episodes, a table per task and goal style, results.json and fig5.png."""
+    from pathlib import Path
+
+    from shared import evaluation
+    from shared.files import write_text
+
+    features = args.features if args.features == "color" else {"type": args.features}
+    if args.weights and isinstance(features, dict):
+        features["weights"] = args.weights
+    methods = [m for m in args.methods.split(",") if m]
+    bad = [m for m in methods if m not in evaluation.METHODS]
+    if bad or args.episodes < 1:
+        raise ValueError(f"methods must be among {evaluation.METHODS} and --episodes ≥ 1 (got {bad}, {args.episodes})")
+    cfg = evaluation.EvalConfig(features=features, masks=args.masks, max_actions=args.max_actions, seed=args.seed)
+    results = evaluation.evaluate(args.task or ["rearrange", "push"], args.style or ["same"], args.episodes,
+                                  args.seed, methods, cfg)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = evaluation.results_json(results)
+    write_text(out / "results.json", json.dumps(report, indent=1))
+    rows = report["summary"]
+    evaluation.bar_chart(rows, out / "fig5.png")
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(evaluation.format_table(rows))
+        print(f"results: {out / 'results.json'}, chart: {out / 'fig5.png'}")
+    return 0
 
 
 def _arm_operator(args) -> int:
@@ -200,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{out}: {args.steps} frame sets of task {args.task} (seed {args.seed}), goal in {out}/goal")
         elif args.command == "arm":
             return _arm_operator(args)
+        elif args.command == "eval":
+            return _evaluate(args)
         elif args.command == "bench":
             from shared import bench
 
