@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, default=0.004, help="grid spacing in metres")
     p.add_argument("--color", choices=["instance", "color", "pca"], default="instance",
                    help="vertex colours: instance masks, fused colour, or a PCA of fused features")
-    p.add_argument("--features", choices=["classical", "dinov2"], default="classical", help="for --color pca")
+    p.add_argument("--features", choices=["daisy", "classical", "dinov2"], default="daisy", help="for --color pca")
     p.add_argument("--weights", default=None, help="model directory for --features dinov2")
     p.add_argument("--pca", default=None, help="a saved PCA (d3f pca fit) to colour with; else fitted and saved "
                                                "next to the mesh as <out>.pca.npz")
@@ -54,12 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     pcasub = p.add_subparsers(dest="pca_command", required=True)
     f = pcasub.add_parser("fit")
     f.add_argument("--images", nargs="+", required=True)
-    f.add_argument("--features", choices=["classical", "dinov2"], default="classical")
+    f.add_argument("--features", choices=["daisy", "classical", "dinov2"], default="daisy")
     f.add_argument("--weights", default=None)
     f.add_argument("--out", required=True, help="output .npz")
 
     p = sub.add_parser("features", help="dense descriptors of one image")
-    p.add_argument("--backend", choices=["classical", "dinov2"], default="classical")
+    p.add_argument("--backend", choices=["daisy", "classical", "dinov2"], default="daisy")
     p.add_argument("--weights", default=None, help="local Hugging Face-format model directory (dinov2)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--image", required=True)
@@ -113,9 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm-id", default=None)
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
-    p.add_argument("suite", choices=["fusion", "sim", "perception", "all"])
+    p.add_argument("suite", choices=["fusion", "sim", "perception", "descriptor", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.add_argument("--reference", action="store_true",
+                   help="descriptor: add dense RootSIFT (OpenCV) as a reference, ~3 s per image")
+    p.add_argument("--data", default=None,
+                   help="descriptor: a 7-Scenes folder (default: ../shared/data/7scenes beside the repository)")
     return parser
 
 
@@ -203,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "bench":
             from shared import bench
 
-            results = bench.run(args.suite, quick=args.quick)
+            results = bench.run(args.suite, quick=args.quick, reference=args.reference, data=args.data)
             if args.json:
                 print(json.dumps(results, indent=1))
             else:

@@ -142,7 +142,7 @@ def _feature_backend(name: str, weights=None, device: str = "cpu"):
     return make_feature_backend(spec)
 
 
-def fit_pca(images, out_path, features_backend: str = "classical", weights=None):
+def fit_pca(images, out_path, features_backend: str = "daisy", weights=None):
     """A 3-component PCA of the features of these images, saved for reuse (meshes, viewers)."""
     import cv2
 
@@ -162,7 +162,7 @@ def fit_pca(images, out_path, features_backend: str = "classical", weights=None)
 
 
 def mesh(data, time_index: int, bounds, out_path, voxel_m: float = 0.004, color_mode: str = "instance",
-         mu: float = DEFAULT_MU_M, features_backend: str = "classical", weights=None, pca_path=None):
+         mu: float = DEFAULT_MU_M, features_backend: str = "daisy", weights=None, pca_path=None):
     from shared.core.mesh import extract_mesh, vertex_colors, write_ply
     from shared.core.pca import FeaturePCA
 
@@ -241,7 +241,7 @@ def demo(out_dir: str | Path, seed: int = 0, scene: str = "sim", task: str = "re
     write_ply(out / "mesh_color.ply", verts, faces, vertex_colors(frame.field, verts, "color"))
     from shared.core.pca import FeaturePCA
 
-    frame.field.add_layer("feats", [_feature_backend("classical").extract(v.color).feats for v in frame.views])
+    frame.field.add_layer("feats", [_feature_backend("daisy").extract(v.color).feats for v in frame.views])
     pts = surface_points(frame.views, stride=3)
     s = frame.field.evaluate(pts, layers=("masks", "color", "feats"))
     ok = s.valid.numpy()

@@ -110,7 +110,7 @@ def test_fusion_reports_inconsistent_sets(tmp_path):
 
 
 def test_fusion_with_its_own_mask_and_feature_backends(tmp_path):
-    """masks: geometry and features: classical, from frames alone (no InstanceMasks on the bus)."""
+    """masks: geometry and features: daisy (the weight-free default), from frames alone (no InstanceMasks on the bus)."""
     from services.fusion.service import FrameSetFuser
 
     scene = SynthScene.random(seed=6, num_objects=3)
@@ -120,10 +120,10 @@ def test_fusion_with_its_own_mask_and_feature_backends(tmp_path):
              for v in views}
     cfg = FusionServiceConfig(per_instance=20, masks={"type": "geometry", "bounds": [[-0.5, 0.5], [-0.5, 0.5],
                                                                                     [-0.06, 0.3]]},
-                              features={"type": "classical"})
+                              features={"type": "daisy"})
     fused = FrameSetFuser(cfg)(entry)
     res, labels = fused.keypoints, fused.labels
     assert len(labels) == 3 and set(labels) == {"object"} and fused.instance_ids.tolist() == [1, 2, 3]
     assert np.bincount(res.instance).tolist() == [0, 20, 20, 20]
-    assert res.feats.shape == (60, 33)
+    assert res.feats.shape == (60, 202)
     assert np.abs(scene.sdf(res.points)).max() < 3e-3

@@ -36,7 +36,7 @@ class FusionServiceConfig:
     # Where instance masks come from: "bus" (InstanceMasks messages: extraction workers or the sim), or a
     # mask backend computed here from the frames, e.g. {"type": "geometry"}.
     masks: object = "bus"
-    # Keypoint descriptors: "color" (fused RGB) or a feature backend, e.g. {"type": "classical"}.
+    # Keypoint descriptors: "color" (fused RGB) or a feature backend, e.g. {"type": "daisy"}.
     features: object = "color"
     # Distinct instances one frame set may hold (union over cameras). Per-view probability maps cost
     # H·W·(max_instances + 1)·4 bytes each, so this, not what a message claims, bounds fusion memory.
