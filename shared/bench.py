@@ -217,11 +217,13 @@ def bench_perception(quick: bool = False) -> dict:
     and the time of fusion + cross-view consensus for a simulated frame set."""
     import tempfile
 
-    from shared.perception.features import ClassicalFeatures, Dinov2Features
+    from shared.perception.features import ClassicalFeatures, DaisyFeatures, Dinov2Features
 
     _, views, segs = bench_scene()
     img = views[0].color
     out: dict = {"image": list(img.shape[:2])}
+    t, _, _ = measure(lambda: DaisyFeatures().extract(img), 1 if quick else 3)
+    out["daisy_images_per_s"] = 1 / t
     t, _, _ = measure(lambda: ClassicalFeatures().extract(img), 1 if quick else 3)
     out["classical_images_per_s"] = 1 / t
     from transformers import Dinov2Config, Dinov2Model
@@ -240,6 +242,48 @@ def bench_perception(quick: bool = False) -> dict:
     if not quick:
         out.update(bench_grounded_sam(img))
     out["mask_consensus"] = bench_consensus(views, segs, quick)
+    return out
+
+
+SEVEN_SCENES = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes"
+POSE_VERIFIED_PX = 8.0
+
+
+def bench_descriptor(quick: bool = False, reference: bool = False, data: str | Path | None = None) -> dict:
+    """Weight-free descriptors on real 7-Scenes pairs 30 frames apart: the fraction of correspondences
+    within 20 px (nearest neighbour over the whole target map, truth from depth and poses; see
+    shared/perception/descriptor_eval.py) and images/s, the default `daisy` against `classical` on the same
+    pairs and points, backends taking turns on every image. Also reported on the pairs whose poses agree
+    with the images (verified sparse matches within POSE_VERIFIED_PX of the projection), where the truth
+    itself is good to better than the 20 px asked. `reference` adds dense RootSIFT (~3 s per image)."""
+    from shared.perception.descriptor_eval import DenseRootSift, evaluate_pairs, seven_scenes_pairs
+    from shared.perception.features import ClassicalFeatures, DaisyFeatures
+
+    root = Path(data) if data is not None else SEVEN_SCENES
+    if not root.is_dir():
+        return {"skipped": f"7-Scenes folder {root} is absent"}
+    pairs = seven_scenes_pairs(root, gap=30)
+    if not pairs:
+        return {"skipped": f"{root} holds no frame pairs 30 frames apart"}
+    if quick:
+        pairs = pairs[::8]
+    backends = {"daisy": DaisyFeatures(), "classical": ClassicalFeatures()}
+    if reference:
+        backends["rootsift"] = DenseRootSift()
+    n = 1000
+    scores, disagreement = evaluate_pairs(root, pairs, backends, n=n, tol_px=20.0)
+    verified = disagreement <= POSE_VERIFIED_PX  # nan (not measurable) counts as not verified
+    out: dict = {"pairs": len(pairs), "gap_frames": 30, "points_per_pair": n, "tol_px": 20.0,
+                 "pose_verified_pairs": int(verified.sum()), "pose_verified_px": POSE_VERIFIED_PX,
+                 "pose_disagreement_median_px": float(np.nanmedian(disagreement)), "backends": {}}
+    for name, sc in scores.items():
+        acc = np.asarray(sc.within_tol)
+        out["backends"][name] = {
+            "channels": sc.channels, "images_per_s": sc.images_per_s, "within_20px": float(acc.mean()),
+            "within_20px_pose_verified": float(acc[verified].mean()) if verified.any() else None}
+    d, c = out["backends"]["daisy"], out["backends"]["classical"]
+    out["daisy_vs_classical"] = {"accuracy_ratio": d["within_20px"] / max(c["within_20px"], 1e-9),
+                                 "speed_ratio": d["images_per_s"] / c["images_per_s"]}
     return out
 
 
@@ -296,7 +340,8 @@ def bench_consensus(views, segs, quick: bool = False) -> dict:
     return {"consensus_s": t_merge, "geometry_masks_s": t_geo, "consensus_fusion_keypoints_s": t_all}
 
 
-def run(suite: str, quick: bool = False) -> dict:
+def run(suite: str, quick: bool = False, reference: bool = False, data: str | None = None) -> dict:
+    """`reference` and `data` are for the descriptor suite: add dense RootSIFT; the 7-Scenes folder."""
     results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
     if suite in ("fusion", "all"):
@@ -305,6 +350,8 @@ def run(suite: str, quick: bool = False) -> dict:
         results["sim"] = bench_sim(quick)
     if suite in ("perception", "all"):
         results["perception"] = bench_perception(quick)
+    if suite in ("descriptor", "all"):
+        results["descriptor"] = bench_descriptor(quick, reference, data)
     return results
 
 
@@ -339,8 +386,8 @@ def print_results(results: dict) -> None:
               f"{sim['ik_success_rate'] * 100:.1f} % of random reachable targets")
     per = results.get("perception")
     if per:
-        print(f"\nperception on {per['image'][0]}×{per['image'][1]}: classical {per['classical_images_per_s']:.2f} "
-              f"images/s; DINOv2 ViT-S/14 {per['dinov2_vit_s14_images_per_s']:.3f} images/s, ViT-L/14 "
+        print(f"\nperception on {per['image'][0]}×{per['image'][1]}: daisy {per['daisy_images_per_s']:.2f} images/s, "
+              f"classical {per['classical_images_per_s']:.2f} images/s; DINOv2 ViT-S/14 {per['dinov2_vit_s14_images_per_s']:.3f} images/s, ViT-L/14 "
               f"{per['dinov2_vit_l14_images_per_s']:.3f} images/s (random weights, maps "
               f"{per['dinov2_vit_l14_map']})")
         if "grounded_sam_tiny_vitb_images_per_s" in per:
@@ -349,3 +396,18 @@ def print_results(results: dict) -> None:
         mc = per["mask_consensus"]
         print(f"masks: cross-view consensus {mc['consensus_s']:.3f} s, geometry backend {mc['geometry_masks_s']:.3f} s, "
               f"consensus + fusion + keypoints {mc['consensus_fusion_keypoints_s']:.3f} s per 4-view frame set")
+    de = results.get("descriptor")
+    if de and "skipped" in de:
+        print(f"\ndescriptor: skipped: {de['skipped']}")
+    elif de:
+        print(f"\ndescriptor correspondence on 7-Scenes: {de['pairs']} pairs {de['gap_frames']} frames apart, "
+              f"{de['points_per_pair']} points each, nearest neighbour over the whole target map; "
+              f"{de['pose_verified_pairs']} pairs whose poses agree with the images within "
+              f"{de['pose_verified_px']:.0f} px (median disagreement over all pairs "
+              f"{de['pose_disagreement_median_px']:.1f} px)")
+        print(f"{'backend':>10} {'channels':>9} {'images/s':>9} {'within 20 px':>13} {'pose-verified':>14}")
+        for name, b in de["backends"].items():
+            pv = f"{b['within_20px_pose_verified'] * 100:.1f} %" if b["within_20px_pose_verified"] is not None else "n/a"
+            print(f"{name:>10} {b['channels']:>9} {b['images_per_s']:>9.2f} {b['within_20px'] * 100:>11.1f} % {pv:>14}")
+        r = de["daisy_vs_classical"]
+        print(f"daisy vs classical: {r['accuracy_ratio']:.2f}× the accuracy, {r['speed_ratio']:.2f}× the images/s")
