@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from shared.core.fusion import View
-from shared.perception.features import ClassicalFeatures, Dinov2Features, make_feature_backend
+from shared.perception.features import (ClassicalFeatures, DaisyFeatures, Dinov2Features, aligned_grid,
+                                        make_feature_backend)
 from shared.perception.masks import GeometryMasks, MaskResult, SimOracleMasks, make_mask_backend
 
 RNG_IMAGE = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
@@ -132,6 +133,85 @@ def test_classical_features():
     np.testing.assert_allclose(np.linalg.norm(res.feats, axis=2), 1.0, atol=1e-4)
     with pytest.raises(ValueError, match="RGB uint8"):
         fb.extract(np.zeros((50, 50), np.uint8))
+
+
+def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A smooth, non-repeating colour texture (noise summed over several blurs), uint8 RGB."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = sum(cv2.GaussianBlur(rng.normal(0, 1, (h, w, 3)).astype(np.float32), (0, 0), s) * s for s in (1.5, 4, 10))
+    img = (img - img.min()) / (img.max() - img.min())
+    return (40 + 170 * img).astype(np.uint8)
+
+
+def test_daisy_features_shapes_and_defaults():
+    fb = DaisyFeatures()
+    res = fb.extract(RNG_IMAGE)
+    assert res.feats.shape == (30, 40, fb.channels) and fb.channels == 202 and res.feats.dtype == np.float32
+    assert res.feats.flags.c_contiguous and res.backend == "daisy"
+    np.testing.assert_allclose(np.linalg.norm(res.feats, axis=2), 1.0, atol=1e-5)
+    assert res.scale == pytest.approx(159 / 39)
+    assert isinstance(make_feature_backend({}), DaisyFeatures)  # the weight-free default
+    assert isinstance(make_feature_backend("classical"), ClassicalFeatures)  # still available
+    small = DaisyFeatures(stride=1).extract(RNG_IMAGE[:16, :20])  # rings far off a tiny image still work
+    assert small.feats.shape == (16, 20, 202) and np.isfinite(small.feats).all()
+
+
+@pytest.mark.parametrize("bad", [np.zeros((50, 50), np.uint8), np.zeros((50, 50, 3), np.float32),
+                                 np.zeros((50, 50, 4), np.uint8), np.zeros((10, 50, 3), np.uint8)])
+def test_daisy_features_reject_bad_images(bad):
+    with pytest.raises(ValueError):
+        DaisyFeatures().extract(bad)
+
+
+@pytest.mark.parametrize("kwargs", [dict(stride=0), dict(radius=0), dict(rings=0), dict(orientations=1),
+                                    dict(floor=-1), dict(colour_weight=-0.5)])
+def test_daisy_features_reject_bad_parameters(kwargs):
+    with pytest.raises(ValueError):
+        DaisyFeatures(**kwargs)
+
+
+def test_daisy_matches_a_shifted_brighter_view():
+    """The same texture seen 23 px right and 11 px down, 30 % brighter with an offset, in another window:
+    nearest-neighbour matches of interior cells land on the true offset (a whole-image gain and offset of
+    the grey level cancels in the per-histogram normalisation; chroma moves little)."""
+    from shared.perception.descriptor_eval import nearest_cell_pixels, sample_cells
+
+    big = _texture(300, 400)
+    dx, dy = 23, 11
+    a = big[40:280, 40:360]  # 240 × 320
+    b = np.clip(big[40 - dy:280 - dy, 40 - dx:360 - dx].astype(np.float32) * 1.3 + 10, 0, 255).astype(np.uint8)
+    fb = DaisyFeatures()
+    fa, fbm = fb.extract(a).feats, fb.extract(b).feats
+    rng = np.random.default_rng(0)
+    src = np.stack([rng.uniform(50, 270, 300), rng.uniform(50, 190, 300)], 1)  # away from the borders
+    pred = nearest_cell_pixels(sample_cells(fa, src, (240, 320)), fbm, (240, 320))
+    err = np.linalg.norm(pred - (src + [dx, dy]), axis=1)
+    assert (err <= 3.0).mean() >= 0.95  # a cell is ~4 px: the nearest one is at most 2.9 px away
+
+
+@pytest.mark.parametrize("backend", [DaisyFeatures, ClassicalFeatures])
+def test_map_cells_sit_at_corner_aligned_pixels(backend):
+    """Cell (i, j) describes pixel (j·(W − 1)/(w − 1), i·(H − 1)/(h − 1)), fractional in general: the
+    stride-4 map equals the per-pixel (stride-1) map read bilinearly there, and is further from the map read
+    at the rounded pixels (what sampling at integer pixels would give)."""
+    from shared.perception.descriptor_eval import sample_cells
+
+    img = _texture(120, 160, seed=2)
+    coarse = backend(stride=4).extract(img).feats
+    fine = backend(stride=1).extract(img).feats
+    rows, cols = aligned_grid(120, 160, 4)
+    assert coarse.shape[:2] == (len(rows), len(cols)) == (30, 40)
+    uu, vv = np.meshgrid(cols, rows)
+    uv = np.stack([uu.ravel(), vv.ravel()], 1)
+    exact = sample_cells(fine, uv, (120, 160))
+    rounded = sample_cells(fine, np.rint(uv), (120, 160))
+    got = coarse.reshape(-1, coarse.shape[2])
+    inner = ((uv[:, 0] > 8) & (uv[:, 0] < 151) & (uv[:, 1] > 8) & (uv[:, 1] < 111))
+    d_exact = np.linalg.norm(got - exact, axis=1)[inner]
+    d_round = np.linalg.norm(got - rounded, axis=1)[inner]
+    assert np.median(d_exact) < 0.5 * np.median(d_round)
 
 
 # -- consistency on simulated scenes -------------------------------------------------------------------------------
@@ -281,6 +361,27 @@ def test_classical_correspondence_on_7scenes(seven_scenes):
     err = np.linalg.norm(pred - uv[visible], axis=1)
     assert visible.sum() > 1500
     assert (err <= 10).mean() >= 0.4
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_daisy_correspondence_on_7scenes(seven_scenes):
+    """7-Scenes pairs 30 frames apart (every 8th pair of the folder), 1000 points each, nearest neighbour over
+    the whole target map (see shared/perception/descriptor_eval.py). The target, ≥ 65 % within 20 px, is
+    asserted on the pairs whose poses agree with the images (verified sparse SIFT matches within 8 px of the
+    pose-and-depth projection): on the others the truth itself is off by 13–32 px here. Measured: 84 % on
+    the 7 verified pairs of these 13 (3 of the other 6, with truth off by 27–32 px, under 15 %), 65 % on
+    all 13; classical 31 % on all 13."""
+    from shared.perception.descriptor_eval import evaluate_pairs, seven_scenes_pairs
+
+    pairs = seven_scenes_pairs(seven_scenes, gap=30)[::8]
+    assert len(pairs) >= 10
+    scores, disagreement = evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures()}, n=1000)
+    acc = np.asarray(scores["daisy"].within_tol)
+    verified = disagreement <= 8.0
+    assert verified.sum() >= 4, disagreement
+    assert acc[verified].mean() >= 0.65, (acc, disagreement)
+    assert acc.mean() >= 0.55, acc
 
 
 def test_sam2_tracker_with_a_random_model():
