@@ -210,7 +210,10 @@ class KeypointSet(Message):
 
 @dataclass
 class Track(Message):
-    """Tracked keypoints: points (N, 3) world metres now; per-instance world poses (M, 4, 4) relative to start."""
+    """Tracked keypoints: points (N, 3) world metres now; per-instance world poses (M, 4, 4) relative to start
+    (x_now = T x_start, rigid). Optionally `instance_ids` (M,): the instance label of each row of `transforms`
+    (shared.core.tracking.TrackResult.instance_ids), and `displacements` (N, 3) metres: each point's offset
+    from its instance's rigid motion (the non-rigid mode)."""
 
     TYPE: ClassVar[str] = "track"
     source_seq: int = 0
@@ -218,10 +221,24 @@ class Track(Message):
     points: np.ndarray = array_field(ArraySpec(FLOATS, (None, 3)), None)
     instance: np.ndarray = array_field(ArraySpec(("int32",), (None,)), None)
     transforms: np.ndarray = array_field(ArraySpec(FLOATS, (None, 4, 4)), None)
+    instance_ids: np.ndarray | None = array_field(ArraySpec(("int32",), (None,), optional=True))
+    displacements: np.ndarray | None = array_field(ArraySpec(FLOATS, (None, 3), optional=True))
 
     def validate(self) -> None:
         if self.instance.shape != (self.points.shape[0],):
             raise MessageError("instance", "one instance index per point required")
+        for k, mat in enumerate(self.transforms):
+            _check_rigid(f"transforms[{k}]", mat)
+        if self.instance_ids is not None:
+            if self.instance_ids.shape != (self.transforms.shape[0],):
+                raise MessageError("instance_ids", f"one label per transform: expected ({self.transforms.shape[0]},), "
+                                                   f"got {self.instance_ids.shape}")
+            if len(np.unique(self.instance_ids)) != len(self.instance_ids):
+                raise MessageError("instance_ids", "labels must be unique")
+            if not np.isin(self.instance, self.instance_ids).all():
+                raise MessageError("instance", "every point's instance must have a transform in instance_ids")
+        if self.displacements is not None and self.displacements.shape != self.points.shape:
+            raise MessageError("displacements", f"expected {self.points.shape}, got {self.displacements.shape}")
 
 
 @dataclass
