@@ -296,6 +296,106 @@ def bench_consensus(views, segs, quick: bool = False) -> dict:
     return {"consensus_s": t_merge, "geometry_masks_s": t_geo, "consensus_fusion_keypoints_s": t_all}
 
 
+def tracking_scene(steps: int, channels: int = 1024, seed: int = 0):
+    """A simulated tracking sequence: three checker-textured objects (shoe, box, mug) on the sim's table, seen
+    by its four 640×480 cameras, each turning 5° about its vertical axis and sliding 5/6 cm per frame (30° and
+    5 cm in 6 frames). Features: the classical descriptor on the original's 1/10 patch grid (48×64), lifted to
+    `channels` by a fixed random projection (distances kept, the original's DINOv2 width). Returns the
+    keypoints of frame 0 (extract_keypoints, 100 per instance), and per frame: its views, the feature maps
+    (K, 48, 64, C) and the keypoints' true positions (N, 3)."""
+    from services.sim.objects import make_object
+    from services.sim.tasks import quat_mul, quat_z
+    from services.sim.world import SimConfig, SimWorld
+    from shared.core.keypoints import extract_keypoints
+    from shared.perception.features import ClassicalFeatures
+    from shared.workflows import masks_from_segmentation
+
+    objs = [make_object("shoe", 1), make_object("box", 6), make_object("mug", 0)]
+    place = {"shoe_1": (0.05, -0.12, 0.3), "box_6": (0.15, 0.1, 0.0), "mug_0": (-0.1, 0.12, 1.0)}
+    poses = {n: (np.array([x, y, 0.001]), quat_z(a)) for n, (x, y, a) in place.items()}
+    heading = {n: np.array([np.cos(2.1 * k), np.sin(2.1 * k), 0.0]) for k, n in enumerate(place)}
+    backend = ClassicalFeatures(stride=10)
+    proj = torch.randn(backend.channels, channels, generator=torch.Generator().manual_seed(seed)) / backend.channels ** 0.5
+    world = SimWorld(SimConfig(), objs)
+
+    def shoot():
+        for name, (pos, quat) in poses.items():
+            world.set_object_pose(name, pos, quat)
+        world.forward()
+        rendered = world.render_all(noise=False)
+        views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color) for r in rendered]
+        maps = torch.stack([torch.from_numpy(backend.extract(v.color).feats) @ proj for v in views])
+        return views, maps, [r.seg for r in rendered], {n: world.object_transform(n) for n in place}
+
+    try:
+        views, maps, segs, tf0 = shoot()
+        masks, _ = masks_from_segmentation(segs)
+        fld = DescriptorField(views)
+        fld.add_layer("feats", list(maps))
+        with torch.no_grad():
+            kp = extract_keypoints(fld, np.array([[-0.25, 0.3], [-0.3, 0.3], [0.0, 0.15]]), 100, masks=masks,
+                                   feature_layer="feats")
+        frames = []
+        for _ in range(steps):
+            poses = {n: (p + heading[n] * 0.05 / 6, quat_mul(quat_z(np.radians(5)), q)) for n, (p, q) in poses.items()}
+            views, maps, _, tf = shoot()
+            truth = kp.points.copy()
+            for k, name in enumerate(place):
+                motion = tf[name] @ np.linalg.inv(tf0[name])
+                sel = kp.instance == k + 1
+                truth[sel] = kp.points[sel] @ motion[:3, :3].T + motion[:3, 3]
+            frames.append((views, maps, truth))
+    finally:
+        world.close()
+    return kp, frames
+
+
+def bench_tracking(quick: bool = False) -> dict:
+    """Tracking: ms per frame for 3 instances × 100 keypoints with 1024-channel features, the project's solver
+    (Levenberg–Marquardt, warm start) against the original's loop (Adam, lr 0.01, 100 iterations, its own field
+    evaluation) on the same frames, alternating the two per frame; and each one's median keypoint error."""
+    from shared.core.tracking import KeypointTracker, OriginalField, original_adam_tracking, track_frame
+
+    steps = 3 if quick else 6
+    repeats = 1 if quick else 3
+    kp, frames = tracking_scene(steps)
+    order = np.argsort(kp.instance, kind="stable")  # the original's layout: instance-major (M, P, 3)
+    m = len(np.unique(kp.instance))
+    last = kp.points[order].reshape(m, -1, 3)
+    src = kp.feats[order]
+    trk = KeypointTracker(kp.points, kp.instance, kp.feats)
+    t_proj, t_orig, rows = [], [], []
+    for views, maps, truth in frames:
+        fld = DescriptorField(views)
+        fld.add_layer("feats", list(maps))
+        orig_field = OriginalField(views, maps)
+        pred, _ = trk.prediction()
+        for _ in range(repeats):  # the same solve again: the two alternate, so load hits both alike
+            t0 = time.perf_counter()
+            res = track_frame(fld, trk.ref_points, trk.instance, trk.ref_feats, init=pred, prior=pred,
+                              config=trk.config)
+            t_proj.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            out = original_adam_tracking(orig_field, src, last)
+            t_orig.append(time.perf_counter() - t0)
+        trk.step(fld)  # advances the tracker's state (its result equals res)
+        last = out
+        err_p = np.linalg.norm(res.points - truth, axis=1)
+        err_o = np.linalg.norm(out.reshape(-1, 3) - truth[order], axis=1)
+        rows.append({"project_median_error_mm": float(np.median(err_p)) * 1e3,
+                     "original_median_error_mm": float(np.median(err_o)) * 1e3,
+                     "project_iterations": res.iterations, "project_evaluated_points": res.evaluated_points})
+    ms_p, ms_o = float(np.median(t_proj)) * 1e3, float(np.median(t_orig)) * 1e3
+    return {"instances": m, "keypoints": int(len(kp.points)), "channels": int(kp.feats.shape[1]),
+            "frames": steps, "repeats": repeats, "per_frame_motion": "5 deg, 8.3 mm",
+            "project_ms_per_frame": ms_p, "original_ms_per_frame": ms_o, "speedup": ms_o / ms_p,
+            "project_final_error_mm": rows[-1]["project_median_error_mm"],
+            "original_final_error_mm": rows[-1]["original_median_error_mm"],
+            "project_mean_error_mm": float(np.mean([r["project_median_error_mm"] for r in rows])),
+            "original_mean_error_mm": float(np.mean([r["original_median_error_mm"] for r in rows])),
+            "per_frame": rows}
+
+
 def run(suite: str, quick: bool = False) -> dict:
     results = {"machine": {"python": platform.python_version(), "torch": torch.__version__,
                            "cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads()}}
@@ -305,6 +405,8 @@ def run(suite: str, quick: bool = False) -> dict:
         results["sim"] = bench_sim(quick)
     if suite in ("perception", "all"):
         results["perception"] = bench_perception(quick)
+    if suite in ("tracking", "all"):
+        results["tracking"] = bench_tracking(quick)
     return results
 
 
@@ -349,3 +451,15 @@ def print_results(results: dict) -> None:
         mc = per["mask_consensus"]
         print(f"masks: cross-view consensus {mc['consensus_s']:.3f} s, geometry backend {mc['geometry_masks_s']:.3f} s, "
               f"consensus + fusion + keypoints {mc['consensus_fusion_keypoints_s']:.3f} s per 4-view frame set")
+    tr = results.get("tracking")
+    if tr:
+        print(f"\ntracking: {tr['instances']} instances × {tr['keypoints'] // tr['instances']} keypoints, "
+              f"{tr['channels']}-channel features, {tr['frames']} frames of {tr['per_frame_motion']} per object "
+              f"(median of {tr['frames'] * tr['repeats']} runs each)")
+        print(f"{'':>22} {'ms/frame':>9} {'final err mm':>13} {'mean err mm':>12}")
+        print(f"{'project (LM)':>22} {tr['project_ms_per_frame']:>9.0f} {tr['project_final_error_mm']:>13.2f} "
+              f"{tr['project_mean_error_mm']:>12.2f}")
+        print(f"{'original (Adam ×100)':>22} {tr['original_ms_per_frame']:>9.0f} {tr['original_final_error_mm']:>13.2f} "
+              f"{tr['original_mean_error_mm']:>12.2f}")
+        print(f"speedup {tr['speedup']:.1f}×; project iterations per frame "
+              f"{[r['project_iterations'] for r in tr['per_frame']]}")

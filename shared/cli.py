@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arm-id", default=None)
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
-    p.add_argument("suite", choices=["fusion", "sim", "perception", "all"])
+    p.add_argument("suite", choices=["fusion", "sim", "perception", "tracking", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     return parser

@@ -330,6 +330,26 @@ def test_bad_inputs_give_clear_errors(sliding_sheet):
                     displacements=np.zeros((3, 3)))
 
 
+def test_the_original_loop_sees_the_same_field_and_follows_the_motion(sliding_sheet):
+    """The benchmark's baseline: its own evaluation (the original's) agrees with the project's fusion, and its
+    Adam loop moves the keypoints towards the truth."""
+    from shared.core.tracking import OriginalField, original_adam_tracking
+
+    kp, fld, truth = sliding_sheet
+    colour = np.stack([v.color.astype(np.float32) / 255 for v in fld.views])
+    orig = OriginalField(fld.views, torch.from_numpy(colour))
+    rng = np.random.default_rng(0)
+    pts = torch.from_numpy((truth + rng.normal(0, 0.01, truth.shape)).astype(np.float32))
+    dist, valid, feats = orig.eval(pts)
+    ours = fld.evaluate(pts, layers=("color",))
+    assert torch.equal(valid, ours.valid)
+    assert torch.allclose(dist[valid], ours.dist[valid], atol=1e-6)
+    assert torch.allclose(feats, ours.layers["color"], atol=1e-5)
+    out = original_adam_tracking(orig, kp.feats, kp.points[None])
+    assert out.shape == (1, len(kp.points), 3)
+    assert _median_mm(out[0], truth) < 0.5 * _median_mm(kp.points, truth)
+
+
 def test_a_track_result_travels_as_a_track_message(sliding_sheet):
     from shared.codec import decode, encode
     from shared.messages import MessageError, Track
