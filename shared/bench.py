@@ -378,7 +378,7 @@ def bench_tracking(quick: bool = False) -> dict:
             t0 = time.perf_counter()
             out = original_adam_tracking(orig_field, src, last)
             t_orig.append(time.perf_counter() - t0)
-        trk.step(fld)  # advances the tracker's state (its result equals res)
+        trk.update(res)
         last = out
         err_p = np.linalg.norm(res.points - truth, axis=1)
         err_o = np.linalg.norm(out.reshape(-1, 3) - truth[order], axis=1)

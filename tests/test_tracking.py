@@ -83,6 +83,13 @@ def _run(kp, frames, config=None, blocked=None):
     return results
 
 
+@pytest.fixture(scope="module")
+def warm_run(sim_sequence):
+    """The sequence tracked with the defaults (warm start on)."""
+    kp, frames, _, _ = sim_sequence
+    return _run(kp, frames)
+
+
 def test_sequence_is_a_rigid_motion_of_5cm_and_30deg(sim_sequence):
     kp, frames, tf0, tf_last = sim_sequence
     assert np.bincount(kp.instance).tolist() == [0, 100, 100, 100]
@@ -93,9 +100,9 @@ def test_sequence_is_a_rigid_motion_of_5cm_and_30deg(sim_sequence):
         assert np.linalg.norm(tf_last[name][:3, 3] - tf0[name][:3, 3]) == pytest.approx(0.05, abs=0.002)
 
 
-def test_rigid_motion_is_tracked_within_5mm(sim_sequence):
+def test_rigid_motion_is_tracked_within_5mm(sim_sequence, warm_run):
     kp, frames, _, _ = sim_sequence
-    results = _run(kp, frames)
+    results = warm_run
     last, truth = results[-1], frames[-1][2]
     assert _median_mm(last.points, truth) < 5.0
     for inst in (1, 2, 3):  # every instance, not only the pooled median
@@ -116,10 +123,10 @@ def test_rigid_motion_with_one_camera_blocked_is_tracked_within_1cm(sim_sequence
     assert _median_mm(results[-1].points, frames[-1][2]) < 10.0
 
 
-def test_warm_start_needs_fewer_iterations_for_the_same_error(sim_sequence):
+def test_warm_start_needs_fewer_iterations_for_the_same_error(sim_sequence, warm_run):
     """Constant velocity: predicting each frame from the last motion saves iterations and keeps the error."""
     kp, frames, _, _ = sim_sequence
-    warm = _run(kp, frames, TrackerConfig(warm_start=True))
+    warm = warm_run
     cold = _run(kp, frames, TrackerConfig(warm_start=False))
     # The first frame has no history: both start from rest.
     assert warm[0].iterations == cold[0].iterations
@@ -348,6 +355,23 @@ def test_the_original_loop_sees_the_same_field_and_follows_the_motion(sliding_sh
     out = original_adam_tracking(orig, kp.feats, kp.points[None])
     assert out.shape == (1, len(kp.points), 3)
     assert _median_mm(out[0], truth) < 0.5 * _median_mm(kp.points, truth)
+
+
+def test_the_tracker_predicts_by_constant_velocity(sliding_sheet):
+    import dataclasses
+
+    kp, fld, _ = sliding_sheet
+    trk = KeypointTracker(kp.points, kp.instance, kp.feats, TrackerConfig(feature_layer="color"))
+    assert np.allclose(trk.prediction()[0], np.eye(4))  # only the first frame: at rest
+    first = trk.step(fld)
+    step = first.transforms[0]
+    assert np.allclose(trk.prediction()[0][0], step @ step)  # the motion since the first frame, once more
+    trk.update(dataclasses.replace(first, transforms=(step @ step)[None]))
+    assert np.allclose(trk.prediction()[0][0], step @ step @ step)
+    trk.config.warm_start = False
+    assert np.allclose(trk.prediction()[0][0], step @ step)  # the last motion
+    with pytest.raises(ValueError, match="not for these keypoints"):
+        trk.update(dataclasses.replace(first, points=first.points[:5]))
 
 
 def test_a_track_result_travels_as_a_track_message(sliding_sheet):

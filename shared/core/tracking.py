@@ -583,14 +583,21 @@ class KeypointTracker:
         return t1 @ np.linalg.inv(t0) @ t1, 2 * d1 - d0
 
     def step(self, fld: DescriptorField) -> TrackResult:
+        """Track into the next frame's field: solve from the prediction, then `update` with the result."""
         pred, disp_pred = self.prediction()
         res = track_frame(fld, self.ref_points, self.instance, self.ref_feats, init=pred, prior=pred,
                           config=self.config, displacements=disp_pred, displacement_prior=disp_pred)
+        self.update(res)
+        return res
+
+    def update(self, res: TrackResult) -> None:
+        """Take `res` (a track_frame result for these keypoints) as the newest frame's motion."""
+        if res.transforms.shape != self.history[-1].shape or res.points.shape != self.ref_points.shape:
+            raise ValueError("the result is not for these keypoints")
         self.history = (self.history + [res.transforms])[-2:]
         disp = self.disp_history[-1] if res.displacements is None else res.displacements.astype(np.float64)
         self.disp_history = (self.disp_history + [disp])[-2:]
         self.last = res
-        return res
 
 
 # -- the original's loop, for comparison ------------------------------------------------------------------------
