@@ -112,6 +112,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default=None)
     p.add_argument("--arm-id", default=None)
 
+    p = sub.add_parser("train-dynamics", help="learn push dynamics (a GNN over keypoints) from simulated pushes")
+    p.add_argument("--task", choices=["push", "debris"], default="push")
+    p.add_argument("--episodes", type=int, default=40, help="simulated training episodes")
+    p.add_argument("--pushes", type=int, default=3, help="random pushes per episode")
+    p.add_argument("--held-out", type=int, default=5, help="held-out episodes for the rollout evaluation")
+    p.add_argument("--steps", type=int, default=2000, help="training steps")
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="folder for dynamics.pt and loss.png")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
     p.add_argument("suite", choices=["fusion", "sim", "perception", "planning", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
@@ -200,6 +211,22 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{out}: {args.steps} frame sets of task {args.task} (seed {args.seed}), goal in {out}/goal")
         elif args.command == "arm":
             return _arm_operator(args)
+        elif args.command == "train-dynamics":
+            from shared.core.gnn import GnnConfig
+            from shared.training import train_dynamics
+
+            m = train_dynamics(args.task, args.out, args.episodes, args.held_out, args.steps, args.seed, args.pushes,
+                               GnnConfig(hidden=args.hidden))
+            if args.json:
+                print(json.dumps(m, indent=1))
+            else:
+                print(f"{m['checkpoint']}: {m['train_pushes']} pushes ({m['train_transitions']} steps) of {m['task']}, "
+                      f"final loss {m['final_loss']:.4f}; loss curve {m['loss_curve']}")
+                print(f"held-out rollouts ({m['held_out_pushes']} pushes), mean keypoint error: GNN "
+                      f"{m['gnn_mean_error_m'] * 1000:.1f} mm, constant position {m['constant_mean_error_m'] * 1000:.1f} "
+                      f"mm, rigid push model {m['rigid_mean_error_m'] * 1000:.1f} mm (at the end: "
+                      f"{m['gnn_final_error_m'] * 1000:.1f} / {m['constant_final_error_m'] * 1000:.1f} / "
+                      f"{m['rigid_final_error_m'] * 1000:.1f} mm)")
         elif args.command == "bench":
             from shared import bench
 
