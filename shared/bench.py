@@ -352,6 +352,40 @@ def bench_planning(quick: bool = False) -> dict:
                      "actions": len(res.actions), "rms_px_now": float(np.sqrt(res.cost)),
                      "rms_px_predicted": float(np.sqrt(res.predicted_costs[-1])) if len(res.predicted_costs)
                      else None}
+    out["gnn"] = bench_gnn(planner_case=(kin, monitor, home, *cases["push_1_instance_horizon_2"][1]), quick=quick)
+    return out
+
+
+def bench_gnn(planner_case=None, quick: bool = False) -> dict:
+    """GNN rollout steps/s (the default ParticleGnn, random weights, 100 keypoints and the pusher; rollouts
+    run on one torch thread, see `shared.core.gnn.single_thread`) for one scene and for a batch of 64
+    candidate scenes, and the planner's ms per MPC step with the learned push model (16 samples × 2
+    iterations, one push)."""
+    from shared.core.gnn import GnnConfig, LearnedPush, ParticleGnn, rollout
+    from shared.core.planning import Planner, PlannerConfig
+
+    torch.manual_seed(0)
+    model = ParticleGnn(GnnConfig()).eval()
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-0.03, -0.02, 0.0], [0.03, 0.02, 0.05], (100, 3))
+    inst = np.ones(100, int)
+    steps = 5 if quick else 10
+    path = np.c_[np.linspace(-0.06, -0.06 + 0.01 * steps, steps + 1), np.zeros(steps + 1), np.full(steps + 1, 0.025)]
+    out = {"config": GnnConfig().__dict__, "keypoints": 100}
+    for b in (1, 64):
+        scenes = np.broadcast_to(pts, (b, *pts.shape)).copy()
+        paths = np.broadcast_to(path, (b, *path.shape)).copy()
+        t, _, _ = measure(lambda: rollout(model, scenes, inst, paths), 1 if quick else 2)
+        out[f"batch_{b}_steps_per_s"] = steps / t
+        out[f"batch_{b}_scene_steps_per_s"] = steps * b / t
+    if planner_case is not None:
+        kin, monitor, home, p, i, cost = planner_case
+        planner = Planner(kin, monitor, PlannerConfig(mode="push", samples=16, iterations=2, push_horizon=1),
+                          push_model=LearnedPush(model))
+        t0 = time.perf_counter()
+        res = planner.plan(p, i, cost, home)
+        out["planner_learned_push_ms_per_step"] = (time.perf_counter() - t0) * 1e3
+        out["planner_learned_push_status"] = res.status
     return out
 
 
@@ -414,9 +448,18 @@ def print_results(results: dict) -> None:
     if pl:
         print(f"\nplanning ({pl['keypoints_per_instance']} keypoints per instance, CEM, IK safety checks):")
         for name, c in pl.items():
-            if not isinstance(c, dict):
+            if not isinstance(c, dict) or name == "gnn":
                 continue
             pred = f"{c['rms_px_predicted']:.1f}" if c["rms_px_predicted"] is not None else "n/a"
             print(f"  {name}: {c['ms_per_step_median']:.0f} ms per MPC step (min {c['ms_per_step_min']:.0f}), "
                   f"{c['samples']} samples × {c['iterations']} iterations, {c['actions']} actions, RMS "
                   f"{c['rms_px_now']:.1f} → {pred} px predicted")
+        g = pl.get("gnn")
+        if g:
+            print(f"  GNN rollout ({g['keypoints']} keypoints + pusher, hidden {g['config']['hidden']}, "
+                  f"{g['config']['layers']} layers, random weights): {g['batch_1_steps_per_s']:.0f} steps/s for one "
+                  f"scene, {g['batch_64_steps_per_s']:.1f} steps/s for 64 candidate scenes "
+                  f"({g['batch_64_scene_steps_per_s']:.0f} scene-steps/s)")
+            if "planner_learned_push_ms_per_step" in g:
+                print(f"  planner with the learned push model (16 samples × 2 iterations, 1 push): "
+                      f"{g['planner_learned_push_ms_per_step']:.0f} ms per MPC step ({g['planner_learned_push_status']})")
