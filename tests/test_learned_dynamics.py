@@ -25,7 +25,7 @@ def test_graph_links_neighbours_roots_and_the_pusher():
     p = torch.as_tensor(pts, dtype=torch.float32)[None]
     a0 = torch.tensor([[-0.06, 0.0, 0.025]])
     a1 = a0 + torch.tensor([[0.01, 0.0, 0.0]])
-    node, edge, snd, rcv = model.build_graph(p, torch.as_tensor(inst), a0, a1)
+    node, edge, snd, rcv, etype = model.build_graph(p, torch.as_tensor(inst), a0, a1)
     n, m = 50, 2
     assert node.shape == (n + m + 1, ParticleGnn.NODE_IN) and edge.shape == (len(snd), ParticleGnn.EDGE_IN)
     kp = (snd < n) & (rcv < n)
@@ -109,8 +109,8 @@ def test_learned_push_plugs_into_the_planner():
 @pytest.mark.slow
 def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episodes(tmp_path):
     """A few simulated pushes, a tiny GNN, a short training: its rollouts on held-out episodes must already
-    be much closer to the simulated keypoints than leaving every keypoint where it was (measured: 0.37–0.40
-    of the baseline's error over three training seeds, mean over the steps; 0.28–0.31 at the end)."""
+    be much closer to the simulated keypoints than leaving every keypoint where it was (measured: 0.34–0.41
+    of the baseline's error over three training seeds, mean over the steps; 0.21–0.47 at the end)."""
     from shared.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
 
     train_rec = simulate_pushes("push", 5, seed=0, pushes_per_episode=2, progress=False)
@@ -118,7 +118,7 @@ def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episod
     assert len(train_rec) >= 4 and len(test_rec) >= 2
     moved = [np.linalg.norm(r.points[-1] - r.points[0], axis=1).max() for r in train_rec]
     assert max(moved) > 0.03  # the data holds real pushes
-    model, losses = train(train_rec, steps=300, config=GnnConfig(hidden=32, layers=3), progress=False)
+    model, losses = train(train_rec, steps=500, config=GnnConfig(hidden=32, layers=3), progress=False)
     assert np.isfinite(losses).all() and losses[-20:].mean() < losses[:20].mean()
     m = evaluate(model, test_rec)
     assert m["gnn_mean_error_m"] < 0.6 * m["constant_mean_error_m"]

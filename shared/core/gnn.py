@@ -13,7 +13,7 @@ the pusher]; edge inputs: [sender − receiver position, its horizontal distance
 pusher, root edge]. Positions enter only as differences, so the model is translation invariant, and every
 scene is turned so that the pusher moves along +x (rotation invariance about the vertical; predictions are
 turned back).
-`layers` rounds of message passing (edge MLP on [h_receiver, h_sender, e], averaged per receiver, residual
+`layers` rounds of message passing (edge MLP on [h_receiver, h_sender, e], pooled per receiver and edge type, residual
 node MLP), then an MLP decodes each keypoint's displacement (in `scale_m` units, outputs of order 1).
 
 `rigid` (the default at inference): per instance, the rigid motion that best fits the predicted
@@ -61,6 +61,10 @@ def _mlp(i, h, o):
 class ParticleGnn(nn.Module):
     NODE_IN = 6
     EDGE_IN = 7
+    # Edge types and how a receiver pools each: keypoint → keypoint (mean over the neighbours), keypoint →
+    # root (max: "is any of my keypoints touched" must not be diluted by the untouched ones), root → keypoint
+    # and pusher → node (one sender each: sum).
+    EDGE_TYPES = 4
 
     def __init__(self, config: GnnConfig | None = None):
         super().__init__()
@@ -69,7 +73,7 @@ class ParticleGnn(nn.Module):
         self.node_enc = _mlp(self.NODE_IN, h, h)
         self.edge_enc = _mlp(self.EDGE_IN, h, h)
         self.msg = nn.ModuleList([_mlp(3 * h, h, h) for _ in range(self.cfg.layers)])
-        self.upd = nn.ModuleList([_mlp(2 * h, h, h) for _ in range(self.cfg.layers)])
+        self.upd = nn.ModuleList([_mlp((1 + self.EDGE_TYPES) * h, h, h) for _ in range(self.cfg.layers)])
         self.dec = _mlp(h, h, 3)
 
     # -- graph construction ------------------------------------------------------------------------------------
@@ -80,7 +84,7 @@ class ParticleGnn(nn.Module):
         keypoints, b·S + N + [0, M) its instance roots (at each instance's centroid, linked both ways with all
         of its keypoints, so that an instance moves as a whole however far its keypoints are from the pusher),
         b·S + N + M its pusher, S = N + M + 1. Returns node inputs (B·S, 6), edge inputs (E, 7), senders (E,),
-        receivers (E,)."""
+        receivers (E,) and edge types (E,) (see EDGE_TYPES)."""
         cfg = self.cfg
         b, n, _ = points.shape
         ids, inst_idx = torch.unique(instance, return_inverse=True)
@@ -128,7 +132,9 @@ class ParticleGnn(nn.Module):
         same = (inst_full[senders] == inst_full[receivers]).to(points.dtype)
         edge = torch.cat([rel / cfg.radius_m, torch.linalg.norm(rel[:, :2], dim=1, keepdim=True) / cfg.radius_m,
                           same[:, None], kind[:, None], is_root[:, None]], 1)
-        return node.reshape(-1, self.NODE_IN), edge, senders, receivers
+        etype = torch.cat([torch.zeros(len(kp_s)), torch.ones(len(kp)), torch.full((len(kp),), 2.0),
+                           torch.full((len(pu_s),), 3.0)]).long()
+        return node.reshape(-1, self.NODE_IN), edge, senders, receivers, etype
 
     def forward(self, points, instance, pusher, pusher_next) -> torch.Tensor:
         """points (B, N, 3), instance (N,), pusher/pusher_next (B, 3) → displacements (B, N, 3) in metres.
@@ -150,16 +156,22 @@ class ParticleGnn(nn.Module):
 
     def _forward(self, points, instance, pusher, pusher_next) -> torch.Tensor:
         b, n, _ = points.shape
-        node, edge, snd, rcv = self.build_graph(points, instance, pusher, pusher_next)
+        node, edge, snd, rcv, etype = self.build_graph(points, instance, pusher, pusher_next)
         h = self.node_enc(node)
         e = self.edge_enc(edge)
-        # Mean, not sum, over a node's messages: a root hears all of its instance's keypoints, and a sum would
-        # scale with their number.
-        deg = torch.bincount(rcv, minlength=len(h)).clamp_min(1).to(h.dtype)[:, None]
+        groups = [(etype == t).nonzero()[:, 0] for t in range(self.EDGE_TYPES)]
+        deg0 = torch.bincount(rcv[groups[0]], minlength=len(h)).clamp_min(1).to(h.dtype)[:, None]
         for msg, upd in zip(self.msg, self.upd):
             m = msg(torch.cat([h[rcv], h[snd], e], 1))
-            agg = torch.zeros_like(h).index_add_(0, rcv, m) / deg
-            h = h + upd(torch.cat([h, agg], 1))
+            pooled = []
+            for t, idx in enumerate(groups):
+                if t == 1:
+                    pooled.append(torch.zeros_like(h).scatter_reduce(0, rcv[idx, None].expand(-1, h.shape[1]), m[idx],
+                                                                     "amax", include_self=False))
+                else:
+                    agg = torch.zeros_like(h).index_add_(0, rcv[idx], m[idx])
+                    pooled.append(agg / deg0 if t == 0 else agg)
+            h = h + upd(torch.cat([h, *pooled], 1))
         s = node.shape[0] // b
         return self.dec(h).reshape(b, s, 3)[:, :n] * self.cfg.scale_m
 
