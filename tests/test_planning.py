@@ -289,6 +289,9 @@ def test_unsafe_actions_are_never_emitted(arm):
     for row in res.actions:
         _, _, place = decode_action(row, kin.mount)
         assert place[0, 3] < 0.5  # not at the goal (x ≈ 0.9), which is out of reach
+    # The safety check itself refuses a pose below the table, whatever proposes it.
+    ok, _, why = planner.check_poses([top_down_pose([0.0, 0.0, -0.02], 0.0)], HOME_Q)
+    assert not ok and "below the table" in why
 
     class KeepOut(SafetyMonitor):
         """No TCP target with y < −0.05 (a region the planner's screening does not model)."""

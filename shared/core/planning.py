@@ -533,6 +533,11 @@ class Planner:
             if grasp is None:
                 notes.append(f"instance {k}: not graspable ({why})")
                 continue
+            if self.reach_violation(grasp[:3, 3] + [0, 0, c.lift_m]) > 0:
+                r = float(np.linalg.norm(grasp[:2, 3] - np.asarray(self.mount.xyz_m[:2])))
+                notes.append(f"instance {k}: out of the arm's reach ({r:.2f} m from its base axis, screened "
+                             f"{c.reach_min_m}–{c.reach_max_m} m)")
+                continue
             sub = cost_fn.subset(sel)
             init = aligns.get(int(k))
             x0 = np.zeros(3) if init is None else np.array([init[0], *init[1]])
@@ -697,7 +702,9 @@ class Planner:
             seq = x.reshape(len(x), h, 3)
             states, starts, ends, pen = self._rollout_push(points, instance, anchor, seq)
             stroke = np.linalg.norm(ends - starts, axis=-1).sum(1)
-            return cost_fn(states[:, -1]) + pen + c.push_length_cost_px2_per_m * stroke
+            # The mean of the costs after each push, not only the last: MPC executes the first push alone, so
+            # a sequence whose first push does nothing (the second doing all the work) must not win.
+            return cost_fn(states).mean(1) + pen + c.push_length_cost_px2_per_m * stroke
 
         extra = np.vstack([mean, np.tile([phi0, 0.0, dist], h) * np.tile([1, 1, 1.0 / h], h)])
         _, best_c, xs, cs = cem(cost_seq, mean, std, c.samples, c.iterations, c.elite_fraction, lower, upper,
@@ -718,6 +725,9 @@ class Planner:
             tried.append(x)
             seq = x.reshape(1, h, 3)
             states, starts, ends, _ = self._rollout_push(points, instance, anchor, seq)
+            if float(cost_fn(states[0, 0])) > worth:
+                reason = "the first push of the best sequences does not lower the error"
+                continue
             rows, poses, preds, costs, sols = [], [], [], [], []
             q = q0
             for j in range(h):
