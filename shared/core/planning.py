@@ -348,7 +348,15 @@ class Planner:
     """MPC over rigid dynamics (or any model with the same `predict`) with CEM, safe by construction.
 
     kin: `Gen3Kinematics` (world frame, its `mount` converts to the arm base frame); safety: a
-    `SafetyMonitor` over the same kinematics; config: `PlannerConfig`.
+    `SafetyMonitor` over the same kinematics; config: `PlannerConfig`. pick_place_model / push_model: any
+    model with `RigidPickPlace.predict` / `RigidPush.predict`'s signature (a push model may set `landed`
+    (B,) bool after each call), e.g. the learned `shared.core.gnn.LearnedPush`.
+
+    Pick-and-place: per instance, CEM over its planar motion (θ, tx, ty) from the RANSAC alignment; the
+    instances are independent under rigid pick-and-place, so the sequence is the per-instance optima ordered
+    by weighted gain, each placement kept clear of the other instances where they stand at that point.
+    Push: CEM over `push_horizon` strokes (direction, lateral offset, distance past contact, relative to the
+    instance the cost is largest on), scored by the mean cost after each stroke.
     """
 
     def __init__(self, kin, safety, config: PlannerConfig | None = None, pick_place_model=None, push_model=None):
