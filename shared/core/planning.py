@@ -348,7 +348,15 @@ class Planner:
     """MPC over rigid dynamics (or any model with the same `predict`) with CEM, safe by construction.
 
     kin: `Gen3Kinematics` (world frame, its `mount` converts to the arm base frame); safety: a
-    `SafetyMonitor` over the same kinematics; config: `PlannerConfig`.
+    `SafetyMonitor` over the same kinematics; config: `PlannerConfig`. pick_place_model / push_model: any
+    model with `RigidPickPlace.predict` / `RigidPush.predict`'s signature (a push model may set `landed`
+    (B,) bool after each call), e.g. the learned `shared.core.gnn.LearnedPush`.
+
+    Pick-and-place: per instance, CEM over its planar motion (θ, tx, ty) from the RANSAC alignment; the
+    instances are independent under rigid pick-and-place, so the sequence is the per-instance optima ordered
+    by weighted gain, each placement kept clear of the other instances where they stand at that point.
+    Push: CEM over `push_horizon` strokes (direction, lateral offset, distance past contact, relative to the
+    instance the cost is largest on), scored by the mean cost after each stroke.
     """
 
     def __init__(self, kin, safety, config: PlannerConfig | None = None, pick_place_model=None, push_model=None):
@@ -533,6 +541,11 @@ class Planner:
             if grasp is None:
                 notes.append(f"instance {k}: not graspable ({why})")
                 continue
+            if self.reach_violation(grasp[:3, 3] + [0, 0, c.lift_m]) > 0:
+                r = float(np.linalg.norm(grasp[:2, 3] - np.asarray(self.mount.xyz_m[:2])))
+                notes.append(f"instance {k}: out of the arm's reach ({r:.2f} m from its base axis, screened "
+                             f"{c.reach_min_m}–{c.reach_max_m} m)")
+                continue
             sub = cost_fn.subset(sel)
             init = aligns.get(int(k))
             x0 = np.zeros(3) if init is None else np.array([init[0], *init[1]])
@@ -697,7 +710,9 @@ class Planner:
             seq = x.reshape(len(x), h, 3)
             states, starts, ends, pen = self._rollout_push(points, instance, anchor, seq)
             stroke = np.linalg.norm(ends - starts, axis=-1).sum(1)
-            return cost_fn(states[:, -1]) + pen + c.push_length_cost_px2_per_m * stroke
+            # The mean of the costs after each push, not only the last: MPC executes the first push alone, so
+            # a sequence whose first push does nothing (the second doing all the work) must not win.
+            return cost_fn(states).mean(1) + pen + c.push_length_cost_px2_per_m * stroke
 
         extra = np.vstack([mean, np.tile([phi0, 0.0, dist], h) * np.tile([1, 1, 1.0 / h], h)])
         _, best_c, xs, cs = cem(cost_seq, mean, std, c.samples, c.iterations, c.elite_fraction, lower, upper,
@@ -718,6 +733,9 @@ class Planner:
             tried.append(x)
             seq = x.reshape(1, h, 3)
             states, starts, ends, _ = self._rollout_push(points, instance, anchor, seq)
+            if float(cost_fn(states[0, 0])) > worth:
+                reason = "the first push of the best sequences does not lower the error"
+                continue
             rows, poses, preds, costs, sols = [], [], [], [], []
             q = q0
             for j in range(h):
