@@ -93,3 +93,12 @@ def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
         if not ok:
             raise OSError(f"{path}: OpenCV could not write this image ({image.dtype} {image.shape})")
     return Path(path)
+
+
+def save_torch(path: str | os.PathLike, obj) -> Path:
+    """torch.save of `obj` (a checkpoint dict) to `path`, atomically."""
+    import torch
+
+    with atomic_write(path, "wb") as fh:
+        torch.save(obj, fh)
+    return Path(path)

@@ -264,15 +264,9 @@ def loss_curve_png(losses: np.ndarray, path, title: str = "one-step loss") -> Pa
 
 def save_checkpoint(model, path, meta: dict | None = None) -> Path:
     """Weights and config in one file, written atomically."""
-    import io
+    from shared.files import save_torch
 
-    from shared.files import atomic_write
-
-    buf = io.BytesIO()
-    torch.save({"state_dict": model.state_dict(), "config": model.config_dict(), "meta": meta or {}}, buf)
-    with atomic_write(path, "wb") as f:
-        f.write(buf.getvalue())
-    return Path(path)
+    return save_torch(path, {"state_dict": model.state_dict(), "config": model.config_dict(), "meta": meta or {}})
 
 
 def load_checkpoint(path):
