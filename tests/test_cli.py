@@ -112,7 +112,7 @@ def test_mesh_coloured_by_a_reusable_pca(scene_dir, tmp_path):
     images = [str(scene_dir / f"camera_{i}" / "color" / "0.png") for i in range(4)]
     assert main(["pca", "fit", "--images", *images, "--out", str(tmp_path / "p.npz")]) == 0
     pca = FeaturePCA.load(tmp_path / "p.npz")
-    assert pca.components.shape == (3, 33)
+    assert pca.components.shape == (3, 202)  # the default descriptor, daisy
     bounds = ["-0.4", "0.4", "-0.35", "0.35", "0", "0.2"]
     for extra, name in ((["--pca", str(tmp_path / "p.npz")], "a.ply"), ([], "b.ply")):
         ply = tmp_path / name

@@ -3,6 +3,7 @@ import shlex
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 import yaml
 
@@ -136,3 +137,30 @@ def test_measure_reports_time_and_memory():
     assert secs > 0 and out == 20_000_000
     if peak is not None:  # /proc/self/clear_refs may be unavailable in some sandboxes
         assert peak > 100  # MiB: the 160 MB array
+
+
+def test_descriptor_benchmark_skips_without_data(tmp_path, capsys):
+    from shared import bench
+
+    results = bench.run("descriptor", data=str(tmp_path / "absent"))
+    assert "absent" in results["descriptor"]["skipped"]
+    bench.print_results(results)
+    assert "descriptor: skipped" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_descriptor_benchmark_on_7scenes(seven_scenes, capsys):
+    """The quick suite (every 8th pair): daisy and classical on the same pairs, with their ratios."""
+    from shared import bench
+
+    results = bench.run("descriptor", quick=True, data=str(seven_scenes))
+    de = results["descriptor"]
+    assert de["pairs"] >= 10 and set(de["backends"]) == {"daisy", "classical"}
+    d, c = de["backends"]["daisy"], de["backends"]["classical"]
+    assert d["channels"] == 202 and c["channels"] == 33
+    assert d["within_20px"] > 1.5 * c["within_20px"]
+    assert de["daisy_vs_classical"]["accuracy_ratio"] == pytest.approx(d["within_20px"] / c["within_20px"])
+    bench.print_results(results)
+    out = capsys.readouterr().out
+    assert "daisy vs classical" in out and "pose-verified" in out
