@@ -255,7 +255,7 @@ def bench_descriptor(quick: bool = False, reference: bool = False, data: str | P
     shared/perception/descriptor_eval.py) and images/s, the default `daisy` against `classical` on the same
     pairs and points, backends taking turns on every image. Also reported on the pairs whose poses agree
     with the images (verified sparse matches within POSE_VERIFIED_PX of the projection), where the truth
-    itself is good to better than the 20 px asked. `reference` adds dense RootSIFT (~3 s per image)."""
+    itself is good to better than the 20 px asked. `reference` adds dense RootSIFT (3–5 s per image)."""
     from shared.perception.descriptor_eval import DenseRootSift, evaluate_pairs, seven_scenes_pairs
     from shared.perception.features import ClassicalFeatures, DaisyFeatures
 

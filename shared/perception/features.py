@@ -151,11 +151,11 @@ class DaisyFeatures(FeatureBackend):
     rotation invariant (rings are fixed in the image; cameras of a rig rarely roll far).
 
     Where the radius matters: on 7-Scenes pairs 30 frames apart, a radius of 15 pixels (DAISY's usual
-    setting) finds 51 % of correspondences within 20 px, 30 pixels 62 %, 40 pixels 65 %, wider hardly more.
+    setting) finds 54 % of correspondences within 20 px, 30 pixels 64 %, 40 pixels 66 %, 60 pixels 66 %.
 
     Speed: after the σ = 2 presmoothing the orientation maps are built at half size, and each coarser
     smoothing runs on maps halved again while its σ stays ≥ 2 map pixels, so no step touches a
-    full-size 8-channel array: ~30 ms for 480 × 640 on 2 CPU cores (benchmark: `d3f bench descriptor`)."""
+    full-size 8-channel array: ~30 ms for 480 × 640 on 2 idle CPU cores (`d3f bench descriptor`)."""
 
     name = "daisy"
 
