@@ -9,7 +9,7 @@ import torch
 
 from shared.core.fusion import DescriptorField, View
 from shared.core.synth import look_at
-from shared.core.tracking import (KeypointTracker, TrackerConfig, so3_exp, so3_log, track_frame)
+from shared.core.tracking import KeypointTracker, TrackerConfig, so3_exp, so3_log, track_frame
 from shared.perception.features import ClassicalFeatures
 
 STEPS = 6  # frames of the rigid sequence: 5° and 5/6 cm each, 30° and 5 cm in all

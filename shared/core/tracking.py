@@ -156,9 +156,11 @@ class TrackerConfig:
 class TrackResult:
     """points (N, 3) world metres now; instance (N,) the input labels; instance_ids (M,) sorted labels, row
     m of `transforms` (M, 4, 4) (world → world, x = T s⁰, relative to the first frame) and of `cost` (M,)
-    belongs to label instance_ids[m]; displacements (N, 3) metres on top of the rigid motion (non-rigid mode,
-    else None); feature_dist (N,) ‖F_f(x) − f⁰‖; valid (N,) some camera sees the point; iterations: LM
-    iterations of the instance that needed most; evaluated_points: field evaluations this frame."""
+    belongs to label instance_ids[m] (cost: E_m at the result; in the non-rigid mode that stage's objective);
+    displacements (N, 3) metres on top of the rigid motion (non-rigid mode, else None); feature_dist (N,)
+    ‖F_f(x) − f⁰‖; valid (N,) some camera sees the point; iterations: LM iterations (Jacobian evaluations)
+    of the instance that needed most, both stages together; evaluated_points: field evaluations this frame,
+    all points of all stencils and trial steps."""
 
     points: np.ndarray
     instance: np.ndarray
@@ -430,6 +432,7 @@ def _solve_nonrigid(pb: _Problem, rot, trans, disp, disp_prior):
 
     def step(k: int) -> torch.Tensor:
         return torch.full((base.shape[0],), max(h_min, h0 * 0.5 ** k), dtype=torch.float64)
+
     scale = torch.ones(m, dtype=torch.float64)
 
     def reg_cost(d_):
