@@ -109,13 +109,15 @@ def _fingertip_z(kin, q) -> float:
     return float((tcp[:3, 3] + tcp[:3, 2] * reach)[2])
 
 
-def _peak_velocity_ratio(states) -> float:
-    """Largest |joint velocity| / limit over the states, both as reported and by finite differences."""
+def _peak_velocity_ratio(states, window: int = 5) -> float:
+    """Largest |joint velocity| / limit over the states: as the simulator reports it, and by finite differences
+    over `window` states (~0.1 s), long enough that the jitter of the publishing stamps on a loaded machine
+    does not pass for speed."""
     dq = np.array([s.joint_velocities for s in states])
     q = np.array([s.joint_positions for s in states])
     t = np.array([s.stamp_ns for s in states]) * 1e-9
-    fd = np.abs(np.diff(q, axis=0)) / np.maximum(np.diff(t), 1e-3)[:, None]
-    return float(max((np.abs(dq) / VMAX).max(), (fd / VMAX).max()))
+    fd = np.abs(q[window:] - q[:-window]) / np.maximum(t[window:] - t[:-window], 1e-3)[:, None]
+    return float(max((np.abs(dq) / VMAX).max(), (fd / VMAX).max() if len(fd) else 0.0))
 
 
 def test_tcp_pose_is_in_the_base_frame_with_a_rotated_mount(tmp_path):

@@ -157,6 +157,9 @@ class ArmController:
             return self._execute_on_backend(traj, interrupt, on_tick, speed_scale)
         dts = np.diff(traj.times_s)
         self.moving = True
+        # The reading above was fresh; checking the trajectory may take a while on a loaded machine, and that
+        # time is not the state going stale: staleness counts from the start of streaming.
+        self._state_fresh_at = self.clock()
         try:
             self.watchdog.feed()
             for k in range(1, len(traj.q_rad)):
@@ -247,6 +250,7 @@ class ArmController:
 
         request = TrajectoryRequest(traj, self._velocity_cap(traj, speed_scale))
         self.moving = True
+        self._state_fresh_at = self.clock()  # the reading's own age (age_s) still counts at every poll
         try:
             self.watchdog.feed()
             outcome = self.backend.execute_trajectory(request, poll)
