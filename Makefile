@@ -19,17 +19,17 @@ $(STAMP): pyproject.toml constraints.txt
 
 # The closed loop as services over Zenoh (deploy/sim.yaml): progress, the final IoU, logs under $(OUT)/logs.
 demo: $(STAMP)
-	MUJOCO_GL=egl .venv/bin/d3f up --config deploy/sim.yaml --episode --logs $(OUT)/logs --timeout 900
+	.venv/bin/d3f up --config deploy/sim.yaml --episode --logs $(OUT)/logs --timeout 900
 
 # The one-process pipeline on one frame set: fused field, keypoints, meshes, a rerun recording under $(OUT).
 demo-local: $(STAMP)
-	MUJOCO_GL=egl .venv/bin/d3f demo --out $(OUT)
+	.venv/bin/d3f demo --out $(OUT)
 
 test: $(STAMP)
-	MUJOCO_GL=egl $(PY) -m pytest -q tests
+	$(PY) -m pytest -q tests
 
 bench: $(STAMP)
-	MUJOCO_GL=egl .venv/bin/d3f bench all
+	.venv/bin/d3f bench all
 
 clean:
 	rm -rf .venv outputs build *.egg-info

@@ -716,8 +716,8 @@ def _proc_sample(pid: int) -> tuple[float, float] | None:
 
 
 def _start_service(name: str, port: int, sets: list[str], log_dir: Path) -> subprocess.Popen:
-    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`. One OpenMP/BLAS
-    thread unless the environment says otherwise, as `d3f up` runs its children."""
+    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`; its thread budget
+    comes from that config (`threads`), as under `d3f up`."""
     repo = Path(__file__).resolve().parents[1]
     args = [sys.executable, "-m", "shared.cli", "service", name, "--config", f"deploy/services/{name}.yaml",
             "--set", f"rig={PIPELINE_RIG}", "--set", f"bus.connect=[tcp/127.0.0.1:{port}]"]
@@ -725,8 +725,6 @@ def _start_service(name: str, port: int, sets: list[str], log_dir: Path) -> subp
         args += ["--set", s]
     out = open(log_dir / f"{name}-{len(list(log_dir.iterdir()))}.log", "w")
     env = dict(os.environ, PYTHONPATH=str(repo))
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        env.setdefault(var, "1")
     return subprocess.Popen(args, cwd=repo, stdout=out, stderr=subprocess.STDOUT, env=env)
 
 

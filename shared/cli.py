@@ -360,6 +360,9 @@ def _recording_command(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from shared.sim.gl import choose_gl_backend
+
+    choose_gl_backend()  # every command that renders (bench, eval, sim render, demo, service sim) runs headless
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

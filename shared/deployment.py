@@ -372,11 +372,9 @@ class Supervisor:
         self.extra_sets = extra_sets or {}  # process name → extra overrides
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
-        # Several numeric processes on one machine: one thread each, or their thread pools (torch, OpenMP)
-        # spin against each other (measured here: fusion of one set 1.3 s alone, 14–28 s beside the others).
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            env.setdefault(var, "1")
-        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # and idle workers sleep rather than spin
+        # Each service sets its numeric thread budget from its own config (`threads`, shared.node.thread_budget),
+        # as it does under `d3f service` and compose; idle OpenMP workers sleep rather than spin.
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         self.procs: list[Supervised] = []
         python = python or sys.executable
         for proc in dep.processes:

@@ -404,7 +404,7 @@ class Heartbeat(Message):
 
     TYPE: ClassVar[str] = "heartbeat"
     service: str = ""
-    status: str = "ok"  # ok | degraded | error | estop
+    status: str = "ok"  # starting (not subscribed / models not loaded yet) | ok | degraded | error | estop
     uptime_s: float = 0.0
     detail: str = ""  # why, when not ok: the stalest input and its age, or the error
 

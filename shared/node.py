@@ -24,13 +24,42 @@ log = logging.getLogger(__name__)
 
 # After SIGINT/SIGTERM a service's loop gets this long to finish cleanly before the process exits anyway.
 STOP_GRACE_S = 0.8
+# The thread-count variables of the numeric libraries (read by a library when it loads: they reach the
+# processes a service starts, and the libraries it loads later).
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def thread_budget(threads: int) -> int:
+    """Limit this process's numeric thread pools (torch intra- and inter-op, OpenMP, BLAS, OpenCV) to
+    `threads`; 0 leaves the libraries' defaults (one thread per core). Returns the budget applied.
+
+    Several numeric processes on one host each default to a pool per core, and the pools spin against each
+    other: measured on 2 cores, fusion of one frame set took 1.2 s alone and 4.4–4.9 s beside two busy loops
+    with default pools. torch keeps the intra-op count per thread, so a service applies it in every thread
+    that runs numeric work (`service_main` does it in the main and the worker thread)."""
+    if threads < 0:
+        raise ValueError(f"threads must be 0 (library defaults) or a positive count, got {threads}")
+    if threads == 0:
+        return 0
+    for var in THREAD_ENV:
+        os.environ[var] = str(threads)
+    import cv2
+    import torch
+
+    torch.set_num_threads(threads)
+    try:
+        torch.set_num_interop_threads(threads)
+    except RuntimeError:  # settable once, before the first inter-op work; the intra-op pool is what matters
+        pass
+    cv2.setNumThreads(threads)
+    return threads
 
 
 class Heartbeats:
     """Publishes a Heartbeat for `service` every `period_s` from a daemon thread until stopped."""
 
     def __init__(self, bus: Bus, service: str, period_s: float = 1.0, status=lambda: "ok"):
-        """`status()` returns "ok" | "degraded" | "error" | "estop", or a (status, detail) pair."""
+        """`status()` returns "starting" | "ok" | "degraded" | "error" | "estop", or a (status, detail) pair."""
         self._bus, self._service, self._period, self._status = bus, service, period_s, status
         self._stop = threading.Event()
         self._start = time.monotonic()
@@ -63,9 +92,11 @@ class Node:
     """The base of every service process: config → session → inputs → work → outputs.
 
     It owns the bus (session), a liveliness token on `keys.alive(rig, name, instance)`, heartbeats whose
-    status says what is wrong: `error` with the reason set by `fail()`, `degraded` naming the stalest
+    status says what is wrong: `error` with the reason set by `fail()`, `starting` until the service calls
+    `ready()` (its subscriptions are declared and its models loaded: pub/sub does not replay to a subscriber
+    declared later, so `ok` must not be said before), `degraded` naming the stalest
     declared input and its age (an input is stale when nothing arrived for its `stale_after_s`, counted from
-    the node's start until the first sample), else `ok`. A node that finds no peer or router within 5 s
+    readiness until the first sample), else `ok`. A node that finds no peer or router within 5 s
     says so in its log and its heartbeat. Subscriptions through `subscribe(..., input=NAME)` mark arrivals.
     """
 
@@ -82,6 +113,8 @@ class Node:
         self._started = time.monotonic()
         self._peer_wait_s = peer_wait_s
         self._no_peer = False
+        self._ready = False
+        self._starting_detail = "declaring subscriptions and loading models"
         self._token = self.bus.session.liveliness().declare_token(keys.alive(rig, name, self.instance))
         self._beats = Heartbeats(self.bus, name, heartbeat_period_s, status=self.status)
 
@@ -126,6 +159,28 @@ class Node:
         with self._lock:
             self._error = ""
 
+    def ready(self) -> None:
+        """Say `ok` from now on (subject to inputs, errors and the status hook): call once every subscription
+        is declared and every model loaded."""
+        now = time.monotonic()
+        with self._lock:
+            was, self._ready = self._ready, True
+            if not was:  # inputs are awaited from now on: staleness counts from readiness, not from start
+                for watched in self._inputs.values():
+                    watched[1] = max(watched[1], now)
+        if not was:
+            log.info("%s: ready after %.1f s", self.name, time.monotonic() - self._started)
+
+    def starting(self, detail: str) -> None:
+        """What the heartbeat's `starting` names while the service is not ready yet."""
+        with self._lock:
+            self._starting_detail = detail
+
+    @property
+    def is_ready(self) -> bool:
+        with self._lock:
+            return self._ready
+
     def set_status_hook(self, hook) -> None:
         """`hook()` → None, or a (status, detail) that overrides ok/degraded (e.g. the arm's e-stop)."""
         self._extra_status = hook
@@ -146,9 +201,11 @@ class Node:
     def status(self) -> tuple[str, str]:
         self._check_peers()
         with self._lock:
-            error = self._error
+            error, ready, starting = self._error, self._ready, self._starting_detail
         if error:
             return "error", error
+        if not ready:
+            return "starting", starting
         if self._extra_status is not None:
             extra = self._extra_status()
             if extra:
@@ -237,12 +294,15 @@ def service_main(name: str, config_cls, run, argv: list[str] | None = None,
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
     args = p.parse_args(argv)
     cfg = load(config_cls, args.config, args.set)
+    threads = thread_budget(int(getattr(cfg, "threads", 1)))
+    log.info("%s: %s", name, f"{threads} numeric thread(s)" if threads else "numeric threads: library defaults")
     stop = stop_on_signals()
     done = threading.Event()
     failure: list[BaseException] = []
 
     def work():
         try:
+            thread_budget(threads)  # torch's intra-op count is per thread
             run(cfg, stop)
         except BaseException as exc:  # handed to the main thread, which decides the exit
             failure.append(exc)

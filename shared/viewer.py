@@ -334,6 +334,7 @@ class ViewerConfig:
     capacity: samples waiting for the logging thread (older ones are dropped when it falls behind)."""
 
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     keys: str = "d3f/{rig}/**"
     url: str = ""
     rrd: str = "recordings/live.rrd"

@@ -135,6 +135,10 @@ def test_node_heartbeats_say_which_input_is_stale_and_its_liveliness_comes_and_g
     watcher.watch_liveliness(keys.all_alive(RIG), alive.append, gone.append)
     node = Node("probe", RIG, bus=other, heartbeat_period_s=0.1)
     node.subscribe(keys.rgbd(RIG, "0"), lambda k, m: None, expected=RgbdFrame, input="rgbd", stale_after_s=0.2)
+    # Not ready yet: `starting`, whatever its inputs say, until the service declares it is.
+    assert wait_for(lambda: any(b.status == "starting" for b in beats))
+    assert all(b.status == "starting" for b in beats)
+    node.ready()
     assert wait_for(lambda: any(b.status == "degraded" and "rgbd stale" in b.detail for b in beats))
     assert wait_for(lambda: any("/alive/probe/" in k for k in alive))
     stop = threading.Event()

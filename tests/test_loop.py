@@ -77,7 +77,7 @@ def test_make_demo_runs_the_default_deployment_over_zenoh():
 
     _, recipe = _make_rules((REPO / "Makefile").read_text())["demo"]
     tokens = shlex.split(recipe[-1])
-    assert tokens[1:3] == [".venv/bin/d3f", "up"]  # after MUJOCO_GL=egl
+    assert tokens[0:2] == [".venv/bin/d3f", "up"]  # headless without MUJOCO_GL: d3f picks EGL itself
     assert tokens[tokens.index("--config") + 1] == "deploy/sim.yaml" and "--episode" in tokens
 
 
@@ -685,6 +685,8 @@ def test_a_node_alone_says_it_found_no_peer():
 
     node = Node("lonely", "alone", BusConfig(listen=["tcp/127.0.0.1:0"]), peer_wait_s=0.3)
     try:
+        assert node.status()[0] == "starting"
+        node.ready()
         assert node.status() == ("ok", "")
         time.sleep(0.4)
         assert node.status() == ("degraded", "no peer or router")

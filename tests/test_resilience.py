@@ -479,7 +479,7 @@ def test_an_arm_waiting_for_its_backend_does_not_say_ok(services, tmp_path):
                                                         operator_socket=str(tmp_path / "arm.sock"), bus=hub.peer()))
         assert wait_for(lambda: hub.beat("arm"), 10), "no heartbeat from the arm"
         beats = [m for _, m in hub.beats if m.service == "arm"]
-        assert beats[0].status == "degraded" and "starting" in beats[0].detail, beats[0]
+        assert beats[0].status == "starting" and "arm backend" in beats[0].detail, beats[0]
         assert all(m.status != "ok" for m in beats), beats
         services.threads["arm"][0].join(10)  # no sim: the backend gives up, the process would exit
         assert not services.threads["arm"][0].is_alive()

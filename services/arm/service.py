@@ -25,14 +25,15 @@ def run(cfg: ArmServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
 
             node.subscribe(keys.hardware_state(cfg.rig, cfg.arm_id), lambda k, m: None, expected=ArmState,
                            input="hardware_state", stale_after_s=SafetyLimits(**cfg.limits).state_timeout_s)
-        # Until the backend answers (the sim's first state, the robot's connection) no command or e-stop is
-        # taken: the heartbeat says so rather than `ok`.
-        node.set_status_hook(lambda: ("degraded", f"starting: waiting for the {cfg.backend.get('type')} arm backend; "
-                                                  f"commands are not taken yet (e-stops are, and engage at start)"))
+        # Until the backend answers (the sim's first state, the robot's connection) no command is taken: the
+        # heartbeat says `starting` rather than `ok`.
+        node.starting(f"waiting for the {cfg.backend.get('type')} arm backend; commands are not taken yet "
+                      f"(e-stops are, and engage at start)")
         early = StartupEstops(node.bus, cfg)
         service = ArmService(cfg, node.bus, stopping=stop)
         early.hand_over(service)
         node.set_status_hook(lambda: ("estop", service.ctl.estop.reason) if service.ctl.estop.engaged else None)
+        node.ready()
         while not stop.is_set():
             service.step()
     except Exception as exc:

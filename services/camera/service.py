@@ -18,6 +18,7 @@ def run(cfg: CameraServiceConfig, stop: threading.Event, bus: Bus | None = None)
     backend = make_backend(cfg.backend)
     node = Node("camera", cfg.rig, cfg.bus, bus=bus)
     bus = node.bus
+    node.ready()  # no inputs; the backend is open
     sent = 0
     period = 1.0 / cfg.rate_hz
     try:

@@ -19,6 +19,7 @@ def run(cfg: DispatcherConfig, stop: threading.Event, bus=None) -> dict:
     dispatcher = None
     try:
         dispatcher = Dispatcher(cfg, node.bus, node=node)
+        node.ready()
         stop.wait()
     finally:
         if dispatcher is not None:

@@ -21,6 +21,7 @@ def run(cfg: ExtractorConfig, stop: threading.Event, bus=None) -> int:
     try:
         worker = ExtractionWorker(cfg, node.bus, extractor, worker_id=cfg.worker_id or node.instance)
         log.info("extractor %s: %s features, pool %s", worker.id, extractor.backend.name, cfg.pool)
+        node.ready()
         stop.wait()
     finally:
         if worker is not None:

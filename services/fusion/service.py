@@ -63,6 +63,7 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
     if cfg.features == "bus":
         node.subscribe(keys.all_features(cfg.rig), on_features, expected=FeatureMap, input="features",
                        stale_after_s=cfg.stale_after_s)
+    node.ready()
     done = seq = 0
     try:
         while not stop.is_set():

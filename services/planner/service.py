@@ -123,6 +123,7 @@ def run(cfg: PlannerServiceConfig, stop: threading.Event, bus: Bus | None = None
     """Run episodes until `stop`; returns the final LoopStatus of each."""
     node = Node("planner", cfg.rig, cfg.bus, bus=bus)
     io = BusLoopIO(node, cfg)
+    node.ready()
     outcomes = []
     last_goal = None
     # An episode that failed (the arm refused, an e-stop, no fresh track) is an error until a new goal.

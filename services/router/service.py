@@ -21,6 +21,7 @@ def run(cfg: RouterServiceConfig, stop: threading.Event, bus: Bus | None = None)
     bus = Bus(BusConfig(), cfg.rig, "router", session=session)
     # Clients connect to the router, so it has no peer to find: only its own clients count.
     node = Node("router", cfg.rig, bus=bus, peer_wait_s=float("inf"))
+    node.ready()
     try:
         stop.wait()
     finally:

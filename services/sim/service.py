@@ -84,6 +84,7 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
 
     node.subscribe(keys.joint_target(cfg.rig, cfg.arm_id), on_target, expected=ArmCommand)
     node.subscribe(keys.loop_status(cfg.rig), on_loop, expected=LoopStatus, history=True)
+    node.ready()
     labels = [o.category for o in world.objects]
     names = {o.instance: o.category for o in world.objects}
     bus.publish_latched(keys.goal(cfg.rig), Goal(rig=cfg.rig, seq=0, stamp_ns=time.time_ns(), camera_id="reference",

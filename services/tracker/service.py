@@ -68,6 +68,7 @@ def run(cfg: TrackerServiceConfig, stop: threading.Event, bus: Bus | None = None
         return "degraded", f"track lost: waiting for keypoints captured after the loss{stale}"
 
     node.set_status_hook(lost)
+    node.ready()
     sent = 0
     where = keys.all_rgbd(cfg.rig)
     last_note = ""

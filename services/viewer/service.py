@@ -19,6 +19,7 @@ def run(cfg: ViewerConfig, stop: threading.Event, bus: Bus | None = None) -> int
     viewer = LiveViewer(node.bus, cfg.keys.replace("{rig}", cfg.rig), rec, cfg.capacity,
                         RerunLogger(rec, cfg.arm_base_xyz_m, cfg.arm_base_rpy_rad))
     log.info("viewer: %s → %s", cfg.keys.replace("{rig}", cfg.rig), cfg.url or cfg.rrd)
+    node.ready()
     try:
         stop.wait()
     finally:

@@ -108,6 +108,7 @@ class CameraServiceConfig:
     many (0: until stopped), and whether simulated sources' ground-truth masks are published too."""
 
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     backend: dict = dataclasses.field(default_factory=lambda: {"type": "synth"})
     rate_hz: float = 2.0
     max_frame_sets: int = 0  # 0 = run until stopped

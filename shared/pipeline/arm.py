@@ -44,6 +44,7 @@ log = logging.getLogger("d3f.arm")
 @dataclasses.dataclass
 class ArmServiceConfig:
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     arm_id: str = "gen3"
     backend: dict = dataclasses.field(default_factory=lambda: {"type": "sim"})
     # The calibrated arm mount: base_link in the world, position (m) and roll-pitch-yaw (rad).

@@ -51,6 +51,7 @@ class ExtractorConfig:
     nothing that matters at 1e-3). `pool`: which dispatcher's pool it joins. `worker_id`: "" → pid + random."""
 
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     pool: str = "features"
     features: object = dataclasses.field(default_factory=lambda: {"type": "daisy"})
     feature_dtype: str = "float32"

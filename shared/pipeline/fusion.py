@@ -23,6 +23,7 @@ log = logging.getLogger("d3f.fusion")
 @dataclasses.dataclass
 class FusionServiceConfig:
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     bounds: list = dataclasses.field(default_factory=lambda: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2])  # world m
     per_instance: int = 100

@@ -37,6 +37,7 @@ log = logging.getLogger("d3f.planner")
 @dataclasses.dataclass
 class PlannerServiceConfig:
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     arm_id: str = "gen3"
     mode: str = "pick_place"  # pick_place | push
     planning: dict = dataclasses.field(default_factory=dict)  # PlannerConfig fields (mode is set above)

@@ -31,6 +31,7 @@ log = logging.getLogger("d3f.tracker")
 @dataclasses.dataclass
 class TrackerServiceConfig:
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     mu: float = 0.02
     # The descriptors tracked: "color" (the fused RGB, what fusion publishes with features: color), "bus"

@@ -59,6 +59,7 @@ def run_recorder(cfg: RecorderConfig, stop: threading.Event, bus: Bus | None = N
     rec = Recorder(node.bus.session, cfg.key_exprs(), writer, queryable=cfg.queryable,
                    max_queue_bytes=int(cfg.max_queue_mb * (1 << 20)), on_error=on_error)
     log.info("recording %s to %s", cfg.key_exprs(), cfg.out)
+    node.ready()
     if ready is not None:
         ready.set()
     t0 = time.monotonic()

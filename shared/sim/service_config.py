@@ -12,6 +12,7 @@ from shared.robot import description as gen3
 @dataclasses.dataclass
 class SimServiceConfig:
     rig: str = "default"
+    threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     arm_id: str = "gen3"
     task: str = "rearrange"
     seed: int = 0

@@ -6,7 +6,7 @@ World frame: z up, the table top is the plane z = 0, the arm base stands on it a
 through `ArmFirmware`, which enforces the joint position and velocity limits and the protection zones itself.
 Cameras follow OpenCV conventions outside this module: `world_to_camera` (4, 4) maps world points into
 a frame with x right, y down, z forward; intrinsics are pixels with pixel centres at integer coordinates.
-Rendering is offscreen (set MUJOCO_GL=egl before the first import of mujoco to render on CPU).
+Rendering is offscreen: without a display, EGL is chosen before mujoco is first imported (`shared.sim.gl`).
 """
 
 from __future__ import annotations
@@ -17,9 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.sim.firmware import ArmFirmware, FirmwareConfig
+from shared.sim.gl import choose_gl_backend, import_mujoco, renderer_error
 from shared.sim.objects import ObjectSpec
 from shared.robot import description as gen3
 from shared.robot.mount import ArmMount
+
+choose_gl_backend()  # before this module's functions first import mujoco: headless hosts render with EGL
 
 ARM_PREFIX = "arm/"
 
@@ -193,7 +196,7 @@ class SimWorld:
     joint targets through position actuators; `step` advances physics by one control period."""
 
     def __init__(self, cfg: SimConfig | None = None, objects: list[ObjectSpec] | None = None):
-        import mujoco
+        mujoco = import_mujoco()
 
         self.cfg = cfg or SimConfig()
         self.objects = list(objects or [])
@@ -349,7 +352,10 @@ class SimWorld:
         import mujoco
 
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.cfg.height, self.cfg.width)
+            try:
+                self._renderer = mujoco.Renderer(self.model, self.cfg.height, self.cfg.width)
+            except (ImportError, OSError, RuntimeError, AttributeError, mujoco.FatalError) as exc:
+                raise renderer_error(exc) from exc
         return self._renderer
 
     def render(self, camera: str, noise: bool = True, data=None) -> RenderedView:
