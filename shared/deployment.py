@@ -451,9 +451,21 @@ class Supervisor:
         return rows
 
     def format_status(self) -> str:
+        """The status table, under a line that counts the processes ready (heartbeat `ok` or `degraded`, as
+        `d3f health` counts them: `starting` is not ready yet)."""
         rows = self.status_rows()
         width = max(len(r[0]) for r in rows)
-        return "\n".join(f"  {n:<{width}}  {s:<28} {h:<12} {d}"[:160] for n, s, h, d in rows)
+        return "\n".join([f"  {readiness(rows)}"] + [f"  {n:<{width}}  {s:<28} {h:<12} {d}"[:160]
+                                                      for n, s, h, d in rows])
+
+
+def readiness(rows: list[tuple[str, str, str, str]]) -> str:
+    """"ready k/n (not yet: …)" over status rows (process, state, heartbeat status, detail): ready is what
+    `d3f health` accepts (`ok`, `degraded`); `starting`, silent, down and error are not."""
+    from shared.operations import HEALTH_OK
+
+    waiting = [n for n, _, h, _ in rows if h not in HEALTH_OK]
+    return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")
 
     def stop(self) -> None:
         """SIGTERM to every process (they exit within a second), SIGKILL to what is left after kill_after_s."""

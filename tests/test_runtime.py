@@ -170,3 +170,12 @@ def test_health_does_not_count_starting_as_ready():
     from shared.operations import HEALTH_OK
 
     assert "starting" not in HEALTH_OK and "ok" in HEALTH_OK
+
+
+def test_the_deployment_table_counts_starting_as_not_ready():
+    from shared.deployment import readiness
+
+    rows = [("router", "pid 1", "ok", ""), ("fusion", "pid 2", "starting", "loading"),
+            ("tracker", "pid 3", "degraded", "rgbd stale 3.0 s"), ("arm", "down (exit 1)", "-", "")]
+    assert readiness(rows) == "ready 2/4 (not yet: fusion, arm)"
+    assert readiness(rows[:1]) == "ready 1/1"

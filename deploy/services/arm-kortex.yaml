@@ -2,6 +2,7 @@
 # No credentials here, and none on the command line: the service reads D3F_KORTEX_USERNAME and
 # D3F_KORTEX_PASSWORD from its environment, or the secret file named in backend.credentials_file.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 arm_id: gen3
 backend:
   type: kortex

@@ -1,5 +1,6 @@
 # Arm service: every command passes the safety layer before it reaches the arm.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 arm_id: gen3
 backend:
   type: sim            # sim (the sim service, over the bus) | kortex (a real Gen3: see deploy/services/arm-kortex.yaml)

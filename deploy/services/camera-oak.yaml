@@ -3,6 +3,7 @@
 # metres; factory intrinsics of the colour camera. Each camera's pose is read from its calibration file:
 # the 4×4 world→camera transform (.npy, or .yaml/.json with a `world_to_camera` key).
 rig: lab
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 backend:
   type: oak
   resolution: 1080p

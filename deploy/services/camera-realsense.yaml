@@ -3,6 +3,7 @@
 # calibration file: the 4×4 world→camera transform (.npy, or .yaml/.json with a `world_to_camera` key).
 # To replay a recording instead of a live camera, give `bag: path/to/recording.bag` in place of `serial`.
 rig: lab
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 backend:
   type: realsense
   width: 640

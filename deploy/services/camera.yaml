@@ -1,6 +1,7 @@
 # Camera service. backend.type: synth (built-in scene), dataset (a D³Fields-layout folder), realsense or oak
 # (real cameras: see camera-realsense.yaml and camera-oak.yaml).
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 backend:
   type: synth
   seed: 0

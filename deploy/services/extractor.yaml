@@ -2,6 +2,7 @@
 # features: daisy needs no weights; on a GPU host use
 #   features: {type: dinov2, weights: /models/dinov2-large, device: cuda, dtype: float16}
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 pool: features          # joins the dispatcher of this pool
 features:
   type: daisy

@@ -1,5 +1,6 @@
 # Fusion service: fuses the frame sets of these cameras and publishes keypoints.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 cameras: ["0", "1", "2", "3"]
 bounds: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2]   # workspace box, world metres: x0 x1 y0 y1 z0 z1
 per_instance: 100

@@ -1,5 +1,6 @@
 # Planner service: goal + tracks → pick-and-place (or push) actions → the arm service, replanning after each.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 arm_id: gen3
 mode: pick_place          # pick_place | push
 planning:

@@ -1,5 +1,6 @@
 # Sim service: physics and rendering of one task episode; stands in for the cameras and the arm hardware.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 arm_id: gen3
 task: rearrange        # rearrange | push | debris | mug-upright
 seed: 0

@@ -1,5 +1,6 @@
 # Tracker service: follows fusion's keypoints through every frame set; re-initialises when a track is lost.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 cameras: ["0", "1", "2", "3"]
 features: color          # must match fusion's `features` (color, or the same backend spec)
 tracking:

@@ -1,6 +1,7 @@
 # Viewer service: the rig's traffic in rerun. url: a running viewer (`rerun` on the workstation listens on
 # rerun+http://127.0.0.1:9876/proxy); leave it empty to write rrd instead.
 rig: default
+threads: 1            # CPU threads of its numeric pools (torch, OpenMP, OpenCV); 0 = one per core
 keys: "d3f/{rig}/**"
 url: ""
 rrd: recordings/live.rrd
