@@ -568,6 +568,10 @@ def run(suite: str, quick: bool = False, reference: bool = False, data: str | No
         results["recording"] = bench_recording(quick)
     if suite in ("pipeline", "all"):
         results["pipeline"] = bench_pipeline(quick, variants=variants)
+    if suite in ("contention", "all"):
+        from shared.bench_contention import bench_contention
+
+        results["contention"] = bench_contention(quick)
     return results
 
 
@@ -648,6 +652,10 @@ def print_results(results: dict) -> None:
         print(f"daisy vs classical: {r['accuracy_ratio']:.2f}× the accuracy, {r['speed_ratio']:.2f}× the images/s")
     if results.get("pipeline"):
         print_pipeline(results["pipeline"])
+    if results.get("contention"):
+        from shared.bench_contention import print_contention
+
+        print_contention(results["contention"])
     tr = results.get("tracking")
     if tr:
         print(f"\ntracking: {tr['instances']} instances × {tr['keypoints'] // tr['instances']} keypoints, "

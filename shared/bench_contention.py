@@ -1,0 +1,121 @@
+"""Fusion beside busy neighbours: the fusion service's time per frame set, alone and with busy loops on the
+same host, for each thread budget (`threads`: 0 = the libraries' defaults, one thread per core; 1 = the
+shipped default). `d3f bench contention`.
+
+The service is the real process (`d3f service fusion` with its deploy config, masks and colour from the bus)
+fed 4-camera 480×640 frame sets of the synthetic scene by this process; a set's time is fusion's own
+(`start_ns` → `done_ns` of the KeypointSet's timing attachment), its CPU is read from /proc.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from shared.bench import PIPELINE_RIG, _free_port, _PipelineProbe, _proc_sample, _start_service
+
+log = logging.getLogger("d3f.bench")
+
+BUSY_LOOP = "while True:\n    pass\n"
+
+
+def _wait_ready(probe: _PipelineProbe, beats: list, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if any(b.status in ("ok", "degraded") for b in beats):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _fuse_sets(probe: _PipelineProbe, pid: int, count: int, timeout_s: float) -> list[tuple[float, float]]:
+    """(fusion seconds, fusion-process CPU seconds) of `count` frame sets sent one at a time."""
+    out = []
+    for _ in range(count):
+        before = _proc_sample(pid)
+        seq = probe.publish_set(with_masks=True)
+        stamp = probe.sets[seq]["stamp_ns"]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with probe.lock:
+                got = probe.keypoints.get(stamp)
+            if got is not None:
+                break
+            time.sleep(0.02)
+        else:
+            raise RuntimeError(f"fusion published no keypoints for a frame set within {timeout_s:.0f} s")
+        after = _proc_sample(pid)
+        cpu = after[0] - before[0] if before and after else float("nan")
+        out.append(((got["done_ns"] - got["start_ns"]) * 1e-9, cpu))
+    return out
+
+
+def bench_contention(quick: bool = False, busy_loops: int = 2, budgets=(0, 1), timeout_s: float = 120.0) -> dict:
+    """Per thread budget: fusion seconds and CPU seconds per frame set (median), quiet and beside
+    `busy_loops` single-threaded busy loops (each a Python process spinning on one core)."""
+    from shared import keys
+    from shared.core.synth import SynthScene
+    from shared.messages import Heartbeat
+
+    scene = SynthScene.random(seed=0, num_objects=3)
+    views, segs = scene.views()
+    sets = 2 if quick else 4
+    log_dir = Path(tempfile.mkdtemp(prefix="d3f-bench-contention-"))
+    port = _free_port()
+    probe = _PipelineProbe(port, views, segs)
+    out = {"cameras": len(views), "image": list(views[0].color.shape[:2]), "instances": scene.num_instances,
+           "per_instance": 100, "busy_loops": busy_loops, "sets": sets, "logs": str(log_dir), "budgets": {}}
+    try:
+        for budget in budgets:
+            beats: list = []
+            sub = probe.bus.subscribe(keys.heartbeat(PIPELINE_RIG, "fusion"), lambda k, m: beats.append(m),
+                                      expected=Heartbeat)
+            fusion = _start_service("fusion", port, [f"threads={budget}", "masks=bus", "features=color",
+                                                     "per_instance=100"], log_dir)
+            busy: list[subprocess.Popen] = []
+            try:
+                if not _wait_ready(probe, beats, 60):
+                    raise RuntimeError(f"the fusion service did not become ready (log in {log_dir})")
+                _fuse_sets(probe, fusion.pid, 1, timeout_s)  # warm-up: first-call allocations
+                quiet = _fuse_sets(probe, fusion.pid, sets, timeout_s)
+                busy = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy_loops)]
+                loaded = _fuse_sets(probe, fusion.pid, sets, timeout_s)
+            finally:
+                for p in busy:
+                    p.kill()
+                    p.wait()
+                fusion.send_signal(signal.SIGTERM)
+                try:
+                    fusion.wait(5)
+                except subprocess.TimeoutExpired:
+                    fusion.kill()
+                    fusion.wait()
+                sub.undeclare()
+            out["budgets"][str(budget)] = {
+                "quiet_s": statistics.median(t for t, _ in quiet), "quiet_cpu_s": statistics.median(c for _, c in quiet),
+                "busy_s": statistics.median(t for t, _ in loaded), "busy_cpu_s": statistics.median(c for _, c in loaded),
+                "busy_all_s": [round(t, 3) for t, _ in loaded]}
+            log.info("threads=%s: %s", budget, out["budgets"][str(budget)])
+    finally:
+        probe.close()
+    return out
+
+
+def print_contention(r: dict) -> None:
+    print(f"\nfusion service per frame set, {r['cameras']} cameras {r['image'][0]}×{r['image'][1]}, "
+          f"{r['instances']} instances × {r['per_instance']} keypoints, masks and colour from the bus; median of "
+          f"{r['sets']} sets, quiet and beside {r['busy_loops']} busy loops (logs {r['logs']})")
+    print(f"  {'threads':<22} {'quiet s':>8} {'CPU s':>7} {'busy s':>8} {'CPU s':>7}  busy sets")
+    for budget, b in r["budgets"].items():
+        name = f"{budget} (library defaults)" if budget == "0" else budget
+        print(f"  {name:<22} {b['quiet_s']:8.2f} {b['quiet_cpu_s']:7.2f} {b['busy_s']:8.2f} {b['busy_cpu_s']:7.2f}"
+              f"  {b['busy_all_s']}")
+    if "0" in r["budgets"] and "1" in r["budgets"]:
+        print(f"  beside busy loops, one thread is {r['budgets']['0']['busy_s'] / r['budgets']['1']['busy_s']:.1f}× "
+              f"faster than the library defaults")
