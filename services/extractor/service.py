@@ -15,10 +15,12 @@ log = logging.getLogger("d3f.extractor")
 
 def run(cfg: ExtractorConfig, stop: threading.Event, bus=None) -> int:
     """Serve jobs until `stop`; returns how many were answered with results."""
-    extractor = Extractor(cfg)  # loads the model before joining: no job waits on a cold start
     node = Node("extractor", cfg.rig, cfg.bus, bus=bus)
+    kind = cfg.features.get("type") if isinstance(cfg.features, dict) else cfg.features
+    node.starting(f"loading the {kind} feature backend")
     worker = None
     try:
+        extractor = Extractor(cfg)  # loads the model before joining the pool: no job waits on a cold start
         worker = ExtractionWorker(cfg, node.bus, extractor, worker_id=cfg.worker_id or node.instance)
         log.info("extractor %s: %s features, pool %s", worker.id, extractor.backend.name, cfg.pool)
         node.ready()
