@@ -10,7 +10,6 @@ fed 4-camera 480×640 frame sets of the synthetic scene by this process; a set's
 from __future__ import annotations
 
 import logging
-import signal
 import statistics
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from shared.bench import PIPELINE_RIG, _free_port, _PipelineProbe, _proc_sample, _start_service
+from shared.bench import PIPELINE_RIG, _free_port, _PipelineProbe, _proc_sample, _start_service, _stop
 
 log = logging.getLogger("d3f.bench")
 
@@ -90,12 +89,7 @@ def bench_contention(quick: bool = False, busy_loops: int = 2, budgets=(0, 1), t
                 for p in busy:
                     p.kill()
                     p.wait()
-                fusion.send_signal(signal.SIGTERM)
-                try:
-                    fusion.wait(5)
-                except subprocess.TimeoutExpired:
-                    fusion.kill()
-                    fusion.wait()
+                _stop({"fusion": fusion}, "fusion")
                 sub.undeclare()
             out["budgets"][str(budget)] = {
                 "quiet_s": statistics.median(t for t, _ in quiet), "quiet_cpu_s": statistics.median(c for _, c in quiet),
