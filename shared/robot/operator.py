@@ -98,16 +98,18 @@ class OperatorServer:
 
     def _answer(self, conn: socket.socket) -> None:
         pid, uid, _ = _peer(conn)
-        if uid not in (os.getuid(), 0):
-            log.warning("operator request from uid %d (pid %d) refused", uid, pid)
-            conn.sendall(json.dumps({"ok": False, "message": f"uid {uid} may not operate this arm"}).encode() + b"\n")
-            return
+        # The request is read (bounded) before any answer, a refusal included: closing on a request not yet
+        # read would make the client's write fail and lose the refusal (a broken pipe instead of the reason).
         data = b""
         while b"\n" not in data and len(data) <= MAX_REQUEST_BYTES:
             chunk = conn.recv(MAX_REQUEST_BYTES)
             if not chunk:
                 break
             data += chunk
+        if uid not in (os.getuid(), 0):
+            log.warning("operator request from uid %d (pid %d) refused", uid, pid)
+            conn.sendall(json.dumps({"ok": False, "message": f"uid {uid} may not operate this arm"}).encode() + b"\n")
+            return
         command = data.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
         if command not in COMMANDS:
             reply = {"ok": False, "message": f"unknown operator command {command[:40]!r}; one of {COMMANDS}"}
