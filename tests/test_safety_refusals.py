@@ -151,13 +151,15 @@ def test_check_pose_accepts_a_rigid_target_inside_the_box(monitor):
 # -- measured state that is not finite ------------------------------------------------------------------
 class ScriptedArm(ArmBackend):
     """A position-controlled arm that reaches each target at once; its clock advances with `advance`.
-    `corrupt(value, from_read=k)` makes joint 3 read `value` from the k-th read on. Everything sent is kept."""
+    `corrupt(value, from_read=k)` makes joint 3 read `value` from the k-th read on. Everything sent is kept
+    (joint targets in `sent`, gripper openings in `gripper`)."""
 
     def __init__(self, q0):
         self.q = np.array(q0, dtype=float)
         self.t = 0.0
         self.reads = 0
         self.sent: list[np.ndarray] = []
+        self.gripper: list[float] = []
         self.bad_from: int | None = None
         self.bad_value = np.nan
 
@@ -177,7 +179,7 @@ class ScriptedArm(ArmBackend):
         self.q = q
 
     def send_gripper(self, opening_m: float) -> None:
-        pass
+        self.gripper.append(float(opening_m))
 
     def advance(self, dt_s: float) -> None:
         self.t += dt_s
