@@ -70,6 +70,10 @@ def _add_credentials(conf: zenoh.Config, cfg: BusConfig, identity: str) -> None:
             for path, what in ((ca, "CA certificate"), (cert, f"certificate of {identity!r}")):
                 if not path.is_file():
                     raise ConfigError(f"bus.tls_dir: {what} {path} does not exist (make them with `d3f certs`)")
+                # Refused here with the reason: the router would refuse it with nothing but a connect timeout.
+                if problem := security.certificate_problem(path):
+                    raise ConfigError(f"bus.tls_dir: {what} {problem} (renew it with `d3f certs` where the CA "
+                                      f"key is kept)")
             security.check_private_file(key, f"private key of {identity!r}")
             tls = {"root_ca_certificate": str(ca), "connect_certificate": str(cert), "connect_private_key": str(key),
                    # Without enable_mtls on the client too, its certificate is silently not sent.

@@ -33,6 +33,26 @@ class SecretError(ValueError):
     """A secret (key, password file) that is missing or readable by others; names the file, never the secret."""
 
 
+def certificate_problem(cert_file: str | Path, now: _dt.datetime | None = None) -> str:
+    """Why the PEM certificate `cert_file` is not valid at `now` (default: this host's clock), "" when it is.
+    Zenoh refuses such a certificate with nothing but a connect timeout; this says which file and when."""
+    from cryptography import x509
+
+    try:
+        cert = x509.load_pem_x509_certificate(Path(cert_file).read_bytes())
+    except (OSError, ValueError) as exc:
+        return f"{cert_file} cannot be read as a PEM certificate ({type(exc).__name__})"
+    now = now or _dt.datetime.now(_dt.timezone.utc)
+    start, end = cert.not_valid_before_utc, cert.not_valid_after_utc
+    stamp = "%Y-%m-%d %H:%M:%S UTC"
+    if now < start:
+        return (f"{cert_file} is not valid before {start.strftime(stamp)} (this host's clock says "
+                f"{now.strftime(stamp)})")
+    if now > end:
+        return f"{cert_file} expired on {end.strftime(stamp)}"
+    return ""
+
+
 def _check_identity(name: str) -> str:
     if not isinstance(name, str) or not _IDENTITY.match(name) or name in (CA_NAME,):
         raise ValueError(f"identity {name!r} must be 1-63 letters, digits, '_', '-', '.', starting with a letter "
@@ -86,7 +106,9 @@ def make_certs(out: str | Path, identities: list[str], router_hosts: list[str] |
 
     Keys are ECDSA P-256. Each certificate's common name is its identity and its subject alternative names
     hold the identity too (peers dial services by name in compose); the router's also holds `router_hosts`
-    (default: router, localhost, 127.0.0.1). An existing identity certificate is kept unless `overwrite`.
+    (default: router, localhost, 127.0.0.1). An existing identity certificate is kept unless `overwrite`, or
+    unless it is expired or not yet valid (then it is made again). A CA certificate that is not valid now is
+    refused (ValueError): what it signs would be refused too.
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -107,12 +129,20 @@ def make_certs(out: str | Path, identities: list[str], router_hosts: list[str] |
     pkcs8 = serialization.PrivateFormat.PKCS8
 
     ca_cert_file, ca_key_file = ca_path(folder), folder / f"{CA_NAME}-key.pem"
-    todo = [i for i in idents if overwrite or not (cert_path(folder, i).is_file() and key_path(folder, i).is_file())]
+    # Made again: missing ones, and those no longer (or not yet) valid, which the router would refuse.
+    todo = [i for i in idents if overwrite or not (cert_path(folder, i).is_file() and key_path(folder, i).is_file())
+            or certificate_problem(cert_path(folder, i))]
+    if ca_cert_file.is_file() and (problem := certificate_problem(ca_cert_file)):
+        raise ValueError(f"the CA certificate {problem}: every certificate it signed is refused; make a new CA "
+                         f"(in an empty folder) and new certificates for every identity")
     if ca_cert_file.is_file() and not ca_key_file.is_file():
         # A host that received its credentials without the CA's key (the way it should be): nothing to sign.
         if todo:
+            why = "; ".join(p for i in todo if (p := certificate_problem(cert_path(folder, i)))
+                            and cert_path(folder, i).is_file())
             raise ValueError(f"{folder} holds {ca_cert_file.name} but not the CA key {ca_key_file.name}: cannot "
-                             f"make certificates for {todo}; make them where the CA key is kept")
+                             f"make certificates for {todo}; make them where the CA key is kept"
+                             + (f" ({why})" if why else ""))
         return {CA_NAME: ca_cert_file, **{i: cert_path(folder, i) for i in idents}}
     if ca_cert_file.is_file() and ca_key_file.is_file():
         ca_key = serialization.load_pem_private_key(read_secret(ca_key_file, binary=True), password=None)
@@ -139,7 +169,7 @@ def make_certs(out: str | Path, identities: list[str], router_hosts: list[str] |
     for ident in idents:
         crt, key = cert_path(folder, ident), key_path(folder, ident)
         written[ident] = crt
-        if crt.is_file() and key.is_file() and not overwrite:
+        if ident not in todo:
             continue
         priv = ec.generate_private_key(ec.SECP256R1())
         names = [ident] + (hosts if ident == ROUTER_IDENTITY else [])

@@ -49,7 +49,8 @@ def test_a_link_below_the_table_inside_the_workspace_and_away_from_the_base_is_r
     assert lim.table_z_m - 0.01 < p[2] < lim.table_z_m, p
     assert np.hypot(*(p[:2] - np.asarray(kin.mount.xyz_m[:2]))) > 2 * lim.base_keepout_radius_m, p
     assert all(frames[t][2, 3] > lim.table_z_m + lim.table_clearance_m for t in TOOL_FRAMES)
-    with pytest.raises(SafetyError, match=r"^spherical_wrist_2_link would go below the table plane \(z = -0\.00\d m\)$"):
+    refusal = r"^spherical_wrist_2_link would go below the table plane \(z = -0\.00\d m\)$"
+    with pytest.raises(SafetyError, match=refusal):
         monitor.check_configuration(WRIST_UNDER_TABLE)
     # The control: 3 cm less on joint 2 lifts the wrist just above the table, and the same arm is accepted.
     assert 0 < kin.all_frames(WRIST_ON_TABLE)["spherical_wrist_2_link"][2, 3] < 0.01
