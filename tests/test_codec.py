@@ -111,7 +111,7 @@ def _repack(header, body):
 
 
 def _expect(payload, field):
-    with pytest.raises(MessageError) as err:
+    with pytest.raises(MessageError, match=f"^{field}: ") as err:
         codec.decode(payload)
     assert err.value.field == field, str(err.value)
     return err.value
@@ -120,7 +120,8 @@ def _expect(payload, field):
 def test_random_bytes():
     rng = np.random.default_rng(5)
     for _ in range(200):
-        with pytest.raises(MessageError):
+        with pytest.raises(MessageError,
+                           match=r"^payload: (not a d3f message \(bad magic bytes\)|too short \(\d+ bytes\))"):
             codec.decode(rng.integers(0, 256, rng.integers(0, 300), dtype=np.uint8).tobytes())
     _expect(b"", "payload")
 
@@ -128,14 +129,15 @@ def test_random_bytes():
 def test_random_bytes_after_magic():
     rng = np.random.default_rng(6)
     for _ in range(200):
-        with pytest.raises(MessageError):
+        with pytest.raises(MessageError,
+                           match=r"^(header: header length \d+ exceeds|header: truncated|payload: too short)"):
             codec.decode(b"D3FM" + rng.integers(0, 256, rng.integers(0, 300), dtype=np.uint8).tobytes())
 
 
 def test_truncated_payloads():
     payload = codec.encode(sample_messages()[0])
     for cut in (3, 8, 20, len(payload) // 2, len(payload) - 1):
-        with pytest.raises(MessageError):
+        with pytest.raises(MessageError, match=r"^\w+: (too short|truncated)"):
             codec.decode(payload[:cut])
     _expect(payload[:-1], "world_to_camera")  # the last array in the payload
 
@@ -194,7 +196,7 @@ def test_nan_and_inf_refused_where_not_allowed():
     _expect(_repack(header, bytes(body)), "depth")
     body[off:off + 4] = np.float32(np.inf).tobytes()
     _expect(_repack(header, bytes(body)), "depth")
-    with pytest.raises(MessageError):
+    with pytest.raises(MessageError, match="^joint_positions: contains NaN or inf$"):
         bad = sample_messages()[10]
         bad.joint_positions = np.array([0, 0, np.nan, 0, 0, 0, 0.0])
         codec.encode(bad)
@@ -257,18 +259,18 @@ def test_header_fields_validated():
 def test_cross_field_validation():
     msg = sample_messages()[0]
     msg.depth = np.zeros((10, 10), np.float32)
-    with pytest.raises(MessageError) as err:
+    with pytest.raises(MessageError, match=r"^depth: shape \(10, 10\) differs from color") as err:
         codec.encode(msg)
     assert err.value.field == "depth"
     msg = sample_messages()[0]
     msg.world_to_camera = np.diag([1.0, 1.0, 2.0, 1.0])
-    with pytest.raises(MessageError):
+    with pytest.raises(MessageError, match="^world_to_camera: rotation part is not orthonormal"):
         codec.encode(msg)
     cmd = ArmCommand(kind="fly")
-    with pytest.raises(MessageError) as err:
+    with pytest.raises(MessageError, match="^kind: unknown arm command kind 'fly'") as err:
         codec.encode(cmd)
     assert err.value.field == "kind"
-    with pytest.raises(MessageError):
+    with pytest.raises(MessageError, match="^joint_positions: required for a joint_position command$"):
         codec.encode(ArmCommand(kind="joint_position"))
 
 
@@ -380,7 +382,7 @@ BAD_MESSAGES = {
 def test_semantic_checks_at_decode_name_the_field(case, monkeypatch):
     msg, field_name = BAD_MESSAGES[case]
     err = _expect(_unchecked_payload(msg, monkeypatch), field_name)
-    with pytest.raises(MessageError):  # and the producer side refuses to send it in the first place
+    with pytest.raises(MessageError, match=f"^{field_name}: "):  # and the producer side refuses to send it too
         codec.encode(msg)
     assert err.reason
 

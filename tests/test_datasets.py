@@ -1,3 +1,5 @@
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -28,7 +30,7 @@ def test_round_trip(written):
 
 
 def _expect(root, fragment):
-    with pytest.raises(DatasetError) as err:
+    with pytest.raises(DatasetError, match=re.escape(fragment)) as err:
         load_d3fields_frame(root, 0)
     assert fragment in str(err.value), str(err.value)
 

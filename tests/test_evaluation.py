@@ -63,10 +63,12 @@ def test_task_objects_start_and_end_within_the_arms_reach():
 def test_bad_configurations_are_refused():
     from shared.cli import main
 
-    for bad in (dict(masks="oracle"), dict(per_instance=1), dict(min_tracked=0.0), dict(tolerance_px=0.0)):
-        with pytest.raises(ValueError):
+    for bad, why in ((dict(masks="oracle"), "masks must be sim-oracle or geometry"),
+                     (dict(per_instance=1), "need per_instance ≥ 3"), (dict(min_tracked=0.0), "min_tracked must be in"),
+                     (dict(tolerance_px=0.0), "the tolerances > 0")):
+        with pytest.raises(ValueError, match=why):
             evaluation.EvalConfig(**bad).validate()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"^method must be one of \('d3fields', '2d'\), got '3d'$"):
         evaluation.run_episode("push", 0, method="3d")
     assert main(["eval", "--task", "push", "--episodes", "1", "--max-actions", "-1"]) == 2
     assert main(["eval", "--task", "push", "--episodes", "0"]) == 2

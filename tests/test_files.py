@@ -13,7 +13,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 class Boom(RuntimeError):
-    pass
+    def __init__(self):
+        super().__init__("injected failure")
 
 
 def _names(folder: Path) -> list[str]:
@@ -22,7 +23,7 @@ def _names(folder: Path) -> list[str]:
 
 def test_file_handle_writer_raising_midway_leaves_nothing(tmp_path):
     target = tmp_path / "out.bin"
-    with pytest.raises(Boom):
+    with pytest.raises(Boom, match="^injected failure$"):
         with atomic_write(target, "wb") as fh:
             fh.write(b"half of it")
             raise Boom()
@@ -32,7 +33,7 @@ def test_file_handle_writer_raising_midway_leaves_nothing(tmp_path):
 def test_failed_rewrite_keeps_the_previous_file(tmp_path):
     target = tmp_path / "notes.txt"
     write_text(target, "version 1\n")
-    with pytest.raises(Boom):
+    with pytest.raises(Boom, match="^injected failure$"):
         with atomic_write(target, "w") as fh:
             fh.write("version 2, cut sh")
             raise Boom()
@@ -70,7 +71,7 @@ def test_save_npz_failing_inside_numpy_leaves_nothing(tmp_path, monkeypatch):
         raise Boom()
 
     monkeypatch.setattr(files.np, "savez", partial_savez)
-    with pytest.raises(Boom):
+    with pytest.raises(Boom, match="^injected failure$"):
         save_npz(tmp_path / "feats.npz", feats=np.zeros(4))
     assert _names(tmp_path) == []
 
@@ -91,7 +92,7 @@ def test_recording_that_fails_midway_leaves_nothing(tmp_path, synth_scene):
         yield views[0]
         raise Boom()  # after the recording has started writing
 
-    with pytest.raises(Boom):
+    with pytest.raises(Boom, match="^injected failure$"):
         write_recording(tmp_path / "scene.rrd", views_then_failure(), {})
     assert _names(tmp_path) == []
     out = write_recording(tmp_path / "scene.rrd", views[:1], {"pts": (np.zeros((3, 3)), np.zeros((3, 3), np.uint8))})

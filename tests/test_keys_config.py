@@ -19,7 +19,7 @@ def test_keys_follow_the_scheme():
 def test_key_chunks_are_validated(bad):
     with pytest.raises(ValueError, match="key chunk"):
         keys.rgbd(bad, "0")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="must be a non-empty key chunk"):
         keys.rgbd("lab", bad)
 
 

@@ -110,7 +110,8 @@ def test_missing_credentials_give_a_clear_error_and_nothing_is_opened(fake, monk
     gen3 = fake.FakeGen3(username=USER, password=PASSWORD)
     monkeypatch.delenv("D3F_KORTEX_USERNAME", raising=False)
     monkeypatch.delenv("D3F_KORTEX_PASSWORD", raising=False)
-    with pytest.raises(KortexCredentialsError) as err:
+    with pytest.raises(KortexCredentialsError,
+                       match="^no Kortex credentials: D3F_KORTEX_USERNAME and D3F_KORTEX_PASSWORD not set") as err:
         KortexArm(ip=gen3.ip)
     msg = str(err.value)
     assert "D3F_KORTEX_USERNAME" in msg and "D3F_KORTEX_PASSWORD" in msg and "credentials_file" in msg
@@ -147,7 +148,7 @@ def test_a_failed_session_closes_the_transport(fake, monkeypatch):
     # The command session works but the feedback session fails: both transports are closed again.
     monkeypatch.setenv("D3F_KORTEX_PASSWORD", PASSWORD)
     gen3.fail("CreateSession", lambda: TimeoutError("no answer"), times=None)
-    with pytest.raises(Exception):
+    with pytest.raises(KortexError, match=r"^could not open a Kortex session on .*: TimeoutError: no answer$"):
         KortexArm(ip=gen3.ip)
     assert gen3.open_transports == 0
     gen3.failures.clear()
@@ -262,7 +263,7 @@ def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
                 gen3.fail("SendJointSpeedsCommand", KServerException(3, 1, "injected"))
 
         t0 = time.monotonic()
-        with pytest.raises(KServerException):
+        with pytest.raises(KServerException, match="ERROR_DEVICE.* => injected"):
             ctl.move_joints(q0, speed_scale=0.6, on_tick=fail_next)
         _assert_stopped_after(gen3, t0)
 
@@ -432,7 +433,7 @@ def test_the_password_is_never_logged_or_kept(rig, caplog, monkeypatch):
     from shared.drivers.kortex import KortexArm, KortexError
 
     monkeypatch.setenv("D3F_KORTEX_PASSWORD", PASSWORD + "-wrong")
-    with pytest.raises(KortexError) as err:
+    with pytest.raises(KortexError, match="could not open a Kortex session .*INVALID_PASSWORD") as err:
         KortexArm(ip=gen3.ip)
     assert PASSWORD not in str(err.value)
     assert not any(PASSWORD in r.getMessage() for r in caplog.records)
@@ -651,7 +652,7 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
     ctl = ArmController(b, kin)
     q0 = b.read().q_rad
     gen3.link_down("tcp")
-    with pytest.raises(Exception):
+    with pytest.raises(TimeoutError, match=r"^\w+: no answer within \d+ ms$"):
         ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
     with pytest.raises(KortexError, match="down"):  # while it is down: refused, nothing moves
         ctl.move_joints(q0 + np.eye(7)[0] * 0.1)

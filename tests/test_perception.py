@@ -76,7 +76,7 @@ def test_dinov2_backend_from_a_local_directory(tiny_dinov2):
 
 
 def test_dinov2_missing_directory_error(tmp_path):
-    with pytest.raises(FileNotFoundError) as err:
+    with pytest.raises(FileNotFoundError, match=r"^DINOv2 weights not found: no config\.json in .*nowhere") as err:
         Dinov2Features(str(tmp_path / "nowhere"))
     msg = str(err.value)
     assert "nowhere" in msg and "huggingface-cli download facebook/dinov2" in msg
@@ -161,14 +161,16 @@ def test_daisy_features_shapes_and_defaults():
 @pytest.mark.parametrize("bad", [np.zeros((50, 50), np.uint8), np.zeros((50, 50, 3), np.float32),
                                  np.zeros((50, 50, 4), np.uint8), np.zeros((10, 50, 3), np.uint8)])
 def test_daisy_features_reject_bad_images(bad):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError,
+                       match=r"^(expected an RGB uint8 image \(H, W, 3\), got|image \(10, 50\) is too small)"):
         DaisyFeatures().extract(bad)
 
 
 @pytest.mark.parametrize("kwargs", [dict(stride=0), dict(radius=0), dict(rings=0), dict(orientations=1),
                                     dict(floor=-1), dict(colour_weight=-0.5)])
 def test_daisy_features_reject_bad_parameters(kwargs):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"^(stride must be ≥ 1|need radius > 0, rings ≥ 1|"
+                                         r"presmooth, floor and colour_weight must be ≥ 0)"):
         DaisyFeatures(**kwargs)
 
 

@@ -312,7 +312,7 @@ def test_unsafe_actions_are_never_emitted(arm):
         if out.status == "refused":
             assert out.reason
         assert_safe(kin, strict, out, p)
-        with pytest.raises(SafetyError):  # the optimum itself would have been refused
+        with pytest.raises(SafetyError, match="^keep-out region$"):  # the optimum itself would have been refused
             strict.check_pose(top_down_pose([0.0, -0.12, 0.03], 0.0))
 
 

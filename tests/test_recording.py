@@ -52,8 +52,12 @@ def test_time_range_forms():
     assert parse_time_range("[2027-01-15T09:00:00+01:00..]", now).start_ns == t0
     t = 1_768_464_000_123_456_789
     assert parse_time_range(f"[{format_instant(t)}..]", now).start_ns == t
-    for bad in ("now(-5m)..", "[now(-5q)..]", "[yesterday..]", "[now();]", "[2027-01-02T00:00:00Z..2027-01-01T00:00:00Z]"):
-        with pytest.raises(TimeRangeError):
+    for bad, why in (("now(-5m)..", "must be enclosed in brackets"),
+                     ("[now(-5q)..]", "duration '-5q' must be <number><unit>"),
+                     ("[yesterday..]", "instant 'yesterday' is neither RFC 3339"),
+                     ("[now();]", "duration '' must be <number><unit>"),
+                     ("[2027-01-02T00:00:00Z..2027-01-01T00:00:00Z]", "the end lies before the start")):
+        with pytest.raises(TimeRangeError, match=why):
             parse_time_range(bad, now)
 
 
@@ -193,7 +197,7 @@ def test_full_disk_stops_without_damage_and_quota_stops_cleanly(tmp_path):
         for i in range(10_000):
             w.write(keys.heartbeat(RIG, "a"), encode(beat(i)), 10**18 + i)
             written.append(i)
-    with pytest.raises(RecordingError):
+    with pytest.raises(RecordingError, match=r"^disk full after \d+ samples; recording stopped"):
         w.write(keys.heartbeat(RIG, "a"), encode(beat(0)))
     flushed = [s for c in w.chunks for s in read_chunk(c)]
     got = [decode(s.payload).seq for s in read_file(tmp_path / "full.mcap")]
@@ -249,7 +253,7 @@ def test_replay_timing_keys_remap_and_inspect(tmp_path):
     assert all(k == keys.heartbeat("lab2", "a") for k, _ in moved)
     assert [decode(p).rig for _, p in moved] == ["lab2"] * 15 and decode(moved[0][1]).detail == "sample 1"
     assert remap_key("d3f/x/camera/0/rgbd", "y") == "d3f/y/camera/0/rgbd"
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^key 'other/x' is not under d3f/<rig>/: it cannot move to rig 'y'$"):
         remap_key("other/x", "y")
     report = inspect(path)
     a = report["keys"][keys.heartbeat(RIG, "a")]

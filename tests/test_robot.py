@@ -86,7 +86,7 @@ def test_ik_reports_unreachable_targets(kin):
     target[:3, 3] = [1.5, 0.0, 0.4]  # beyond the 0.9 m reach
     res = kin.ik(target, HOME)
     assert not res.success and "not reached" in res.message and res.position_error_m > 0.4
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^IK target must be a finite 4×4 transform$"):
         kin.ik(np.full((4, 4), np.nan), HOME)
 
 

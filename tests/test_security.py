@@ -133,7 +133,7 @@ def test_a_client_without_a_valid_certificate_cannot_connect(router, certs):
     ca_only.insert_json5("connect/endpoints", json.dumps([f"tls/localhost:{router}"]))
     ca_only.insert_json5("connect/timeout_ms", "1000")
     ca_only.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(certs_dir / "ca.pem")))
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(zenoh.ZError, match=rf"^Unable to connect to any of \[Single\(tls/localhost:{router}\)\]"):
         zenoh.open(ca_only)  # no client certificate at all
     # A certificate with the planner's name from another CA: the router does not trust it. The rogue client
     # trusts the real CA (so the failure is the router refusing it, not the client refusing the router).
@@ -143,13 +143,13 @@ def test_a_client_without_a_valid_certificate_cannot_connect(router, certs):
         (mixed / name).write_bytes((Path(rogue) / name).read_bytes())
         os.chmod(mixed / name, 0o600)
     (mixed / "ca.pem").write_bytes((certs_dir / "ca.pem").read_bytes())
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(zenoh.ZError, match=rf"^Unable to connect to any of \[Single\(tls/localhost:{router}\)\]"):
         open_session(_bus_cfg(router, mixed, timeout_ms=1000), "planner")
     plain = zenoh.Config()
     plain.insert_json5("mode", '"client"')
     plain.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{router}"]))
     plain.insert_json5("connect/timeout_ms", "1000")
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(zenoh.ZError, match=rf"^Unable to connect to any of \[Single\(tcp/127\.0\.0\.1:{router}\)\]"):
         zenoh.open(plain)  # no TLS at all
     good = open_session(_bus_cfg(router, certs_dir, timeout_ms=3000), "viewer")  # the control: a valid one does
     try:
@@ -366,7 +366,7 @@ def test_heartbeats_are_bound_to_their_service_and_d3f_health_reads_them(router,
 
 def test_d3f_health_gives_up_on_a_router_that_is_not_there(certs):
     t0 = time.monotonic()
-    with pytest.raises(ConnectionError):
+    with pytest.raises(ConnectionError, match=r"^cannot reach the bus: Unable to connect to any of "):
         operations.check_health("sim", RIG, _bus_cfg(free_port(), certs[0]), timeout_s=1.0)
     assert time.monotonic() - t0 < 5
 
@@ -388,7 +388,7 @@ def test_usrpwd_authenticates_and_the_same_policy_applies(tmp_path):
         wrong = tmp_path / "wrong.password"
         wrong.write_text("not-the-password\n")
         wrong.chmod(0o600)
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(zenoh.ZError, match=r"^Unable to connect to any of \[Single\(tcp/127\.0\.0\.1:\d+\)\]"):
             client("planner", wrong, timeout_ms=1000)
         arm, planner, ex = client("arm"), client("planner"), client("extractor")
         sessions += [arm, planner, ex]
@@ -603,7 +603,7 @@ def test_d3f_certs_makes_a_ca_and_private_keys(tmp_path):
     users = (tmp_path / "users.txt").read_text().split()
     assert sorted(u.split(":")[0] for u in users) == ["arm", "planner"]
     assert len({u.split(":")[1] for u in users}) == 2  # one random password each
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"^identity '\.\./escape' must be 1-63 letters"):
         security.make_certs(tmp_path, ["../escape"])
 
 

@@ -97,11 +97,11 @@ def test_field_evaluation_and_sampling_honour_the_stop_hook(synth_scene):
         return len(polls) > 5
 
     t0 = time.monotonic()
-    with pytest.raises(Cancelled):
+    with pytest.raises(Cancelled, match="^field evaluation cancelled$"):
         FrameSetFuser(FusionServiceConfig(bounds=HEAVY_BOUNDS))(entry, should_stop=stop_after_five)
     assert len(polls) == 6  # it stopped at the first poll that said so
     assert time.monotonic() - t0 < 5.0  # the whole set takes far longer
-    with pytest.raises(Cancelled):
+    with pytest.raises(Cancelled, match="^farthest point sampling cancelled$"):
         farthest_point_sampling(torch.rand(1000, 3), 500, should_stop=lambda: True)
 
 

@@ -170,10 +170,10 @@ def test_scripted_push_moves_the_object_along(arm_world):
     assert abs(moved @ np.array([-0.8, 0.6])) < moved @ direction
 
 
-def _refuse(ctl, world, fn):
+def _refuse(ctl, world, fn, why: str):
     q_before = world.arm_state().q_rad.copy()
     target_before = world.arm_state().target_q_rad.copy()
-    with pytest.raises(SafetyError):
+    with pytest.raises(SafetyError, match=why):
         fn()
     world.step(0.5)
     after = world.arm_state()
@@ -187,14 +187,16 @@ def test_refused_commands_never_move_the_arm(arm_world):
     q = world.arm_state().q_rad
     bad_limit = q.copy()
     bad_limit[1] = 2.5  # beyond joint 2's ±2.41
-    _refuse(ctl, world, lambda: ctl.move_joints(bad_limit))
-    _refuse(ctl, world, lambda: ctl.move_joints(np.full(7, np.nan)))
+    _refuse(ctl, world, lambda: ctl.move_joints(bad_limit), r"^joint 2 target 2\.500 rad outside \[-2\.410, 2\.410\]$")
+    _refuse(ctl, world, lambda: ctl.move_joints(np.full(7, np.nan)), "^joint target contains NaN or inf$")
     too_fast = q.copy()
     too_fast[0] += 0.1  # 10 rad/s over 10 ms
-    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 0.01]), np.stack([q, too_fast]))))
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 0.01]), np.stack([q, too_fast]))),
+            r"^joint 1 would move at 10\.00 rad/s at tick 1")
     # Velocity within the limits, but from rest to 1 rad/s in one 10 ms tick: the acceleration is refused.
     steps = q + np.outer(np.arange(40) * 0.01, np.eye(7)[0])
-    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.arange(40) * 0.01, steps)))
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.arange(40) * 0.01, steps)),
+            r"^joint 1 would accelerate at 100\.00 rad/s² at tick 0")
     # Both samples are the same safe configuration (joint 1 turned a full turn), but the straight line
     # between them swings the outstretched arm out of the workspace behind its base.
     res = kin.ik(top_down_pose([0.15, 0.0, 0.2]), q)
@@ -203,27 +205,31 @@ def test_refused_commands_never_move_the_arm(arm_world):
     reach = world.arm_state().q_rad
     turn = reach.copy()
     turn[0] += 2 * np.pi
-    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 20.0]), np.stack([reach, turn]))))
+    _refuse(ctl, world, lambda: ctl.execute(JointTrajectory(np.array([0.0, 20.0]), np.stack([reach, turn]))),
+            "would leave the workspace box at")
     assert ctl.move_joints(q).completed
     world.step(1.5)
     # Below the table: IK to a TCP pose 5 cm under the table top, then command it slowly.
     res = kin.ik(top_down_pose([0.1, 0.0, -0.05]), q)
     assert res.success
-    _refuse(ctl, world, lambda: ctl.move_joints(res.q, speed_scale=0.2))
+    _refuse(ctl, world, lambda: ctl.move_joints(res.q, speed_scale=0.2),
+            r"would leave the workspace box at \[[^\]]*, -0\.\d+\]$")  # the workspace floor, under the table
     # Fingertips into the table while the TCP itself stays above it.
     res = kin.ik(top_down_pose([0.1, 0.0, 0.012]), q)
     assert res.success
-    _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)))
+    _refuse(ctl, world, lambda: ctl.execute(joint_move(q, res.q, kin.velocity_limits, 2 * kin.velocity_limits)),
+            "^the fingertips would go below the table plane")
     # Outside the workspace box.
     narrow = ArmController(SimWorldArm(world), kin, SafetyLimits(workspace_max_m=(0.7, 0.75, 0.3)))
     up = q.copy()
     up[1] = 0.0  # arm straight up: the wrist far above 0.3 m
-    _refuse(narrow, world, lambda: narrow.move_joints(up))
+    _refuse(narrow, world, lambda: narrow.move_joints(up), "would leave the workspace box at")
     # A trajectory that does not start where the arm is.
     away = q.copy()
     away[0] += 0.3
-    _refuse(ctl, world, lambda: ctl.execute(joint_move(away, q, kin.velocity_limits, 2 * kin.velocity_limits)))
-    with pytest.raises(SafetyError):
+    _refuse(ctl, world, lambda: ctl.execute(joint_move(away, q, kin.velocity_limits, 2 * kin.velocity_limits)),
+            r"^trajectory starts 0\.300 rad from the measured joint position")
+    with pytest.raises(SafetyError, match=r"^gripper opening 0\.5 m outside 0 … 0\.085 m$"):
         ctl.command_gripper(0.5)
 
 
@@ -319,7 +325,7 @@ def test_a_goal_many_turns_away_is_refused(arm_world):
     ctl = ArmController(SimWorldArm(world), kin)
     far = world.arm_state().q_rad.copy()
     far[0] += 95.0  # within joint 1's ±100 rad, but ~70 s of spinning
-    _refuse(ctl, world, lambda: ctl.move_joints(far))
+    _refuse(ctl, world, lambda: ctl.move_joints(far), r"^trajectory lasts \d+\.\d s, more than the 60 s allowed")
     with pytest.raises(SafetyError, match="lasts"):
         ctl.move_joints(far)
 
