@@ -1,7 +1,9 @@
 """Commands addressed to another rig or another arm reach this arm's command key (a misconfigured or hostile
 sender): the arm service refuses each, reports it on its errors key and moves nothing; an e-stop, whatever its
-address, is engaged all the same. The arm stage runs over a real Zenoh session on loopback, its control loop
-stepped by the test, the arm a scripted backend that keeps every target it is sent."""
+address, is engaged all the same. A joint reading that is not finite is a fault the stage publishes as such
+(its state says fault, not trusted), reports once and holds once for. The arm stage runs over a real Zenoh
+session on loopback, its control loop stepped by the test, the arm a scripted backend that keeps every target
+it is sent."""
 
 from __future__ import annotations
 
@@ -127,3 +129,29 @@ def test_an_estop_for_another_rig_or_arm_is_engaged_all_the_same_and_reported(st
     assert stage.step_until(lambda: any(m.startswith("joint_position refused: e-stop engaged")
                                         for m in stage.arm_errors()))
     assert stage.svc.executed == 0 and all(np.allclose(q, HOME) for q in stage.arm.sent)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_reading_is_published_as_a_fault_reported_once_and_nothing_moves(stage, bad):
+    stage.svc.publish_state(stage.arm.read())
+    sent = len(stage.arm.sent)
+    stage.arm.corrupt(bad, from_read=stage.arm.reads + 1)
+    n_states = len(stage.states)
+    # Its state keeps coming, and says what happened: a fault, not trusted, the e-stop latched.
+    assert stage.step_until(lambda: any(m.mode == "fault" for m in stage.states[n_states:]))
+    fault = next(m for m in stage.states[n_states:] if m.mode == "fault")
+    assert not fault.trusted and fault.estop
+    np.testing.assert_allclose(fault.joint_positions, HOME)  # the last finite reading, not a made-up one
+    stage.send(kind="joint_position", joint_positions=GOAL)
+    assert stage.step_until(lambda: any(m.startswith("joint_position refused: e-stop engaged (state fault: "
+                                                     "measured joint positions are not 7 finite values")
+                                        for m in stage.arm_errors()))
+    for _ in range(30):
+        stage.svc.step()
+    assert wait_for(lambda: any(m.startswith("measured state not trusted, e-stop latched") for m in stage.arm_errors()))
+    errors = stage.arm_errors()
+    assert sum(m.startswith("measured state not trusted") for m in errors) == 1, errors
+    assert not any("state update failed" in m for m in errors), errors  # no report at every tick
+    # One hold at the last believed configuration, nothing else, never the goal.
+    assert len(stage.arm.sent) == sent + 1 and np.allclose(stage.arm.sent[-1], HOME)
+    assert stage.svc.executed == 0

@@ -130,6 +130,7 @@ class ArmService:
         self._last_drop_report = 0.0
         self._last_stale_report = 0.0
         self._reported_arm_fault = ""
+        self._last_finite_q = np.zeros(7)  # see publish_state
         self.command_key = keys.arm_command(cfg.rig, cfg.arm_id)
         self.ctl.estop.listeners.append(self._on_estop_event)
         bus.subscribe(keys.arm_estop(cfg.rig, cfg.arm_id), self._on_estop_request, expected=ArmCommand)
@@ -236,6 +237,14 @@ class ArmService:
         ctl = self.ctl
         mode = "fault" if not ctl.trusted else "estop" if ctl.estop.engaged else "moving" if ctl.moving else "ready"
         known = bool(np.isfinite(s.gripper_opening_m))
+        q, dq = np.asarray(s.q_rad, float), np.asarray(s.dq_rad_s, float)
+        # A reading that is not finite (the state monitor faulted it) is published as the fault it is, with the
+        # last finite configuration and trusted False, rather than failing to publish (and reporting) every tick.
+        if np.isfinite(q).all():
+            self._last_finite_q = q
+        else:
+            q = self._last_finite_q
+        dq = np.where(np.isfinite(dq), dq, 0.0)
         self._state_seq += 1
         self.bus.publish(keys.arm_state(self.cfg.rig, self.cfg.arm_id),
                          ArmState(rig=self.cfg.rig, seq=self._state_seq, stamp_ns=time.time_ns(),
@@ -244,9 +253,7 @@ class ArmService:
                                   gripper_opening_m=float(np.clip(s.gripper_opening_m, 0, gen3.GRIPPER_STROKE_M))
                                   if known else 0.0,
                                   commands_executed=self.executed, commands_dropped=self.inbox.total.total,
-                                  joint_positions=np.asarray(s.q_rad, float),
-                                  joint_velocities=np.asarray(s.dq_rad_s, float),
-                                  tcp_pose=self.kin.fk_base(s.q_rad)))
+                                  joint_positions=q, joint_velocities=dq, tcp_pose=self.kin.fk_base(q)))
 
     def _report_drops(self) -> None:
         now = time.monotonic()
