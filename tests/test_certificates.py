@@ -45,7 +45,7 @@ def _write_key(path: Path, key) -> None:
     os.chmod(path, 0o600)
 
 
-def issue(folder: Path, ca_dir: Path, identity: str, start: dt.datetime, end: dt.datetime,
+def signed(folder: Path, ca_dir: Path, identity: str, start: dt.datetime, end: dt.datetime,
           names: tuple = ()) -> Path:
     """`folder` as `d3f certs` lays it out for one identity: the CA's certificate from `ca_dir`, and a
     certificate of `identity` signed by that CA, valid from `start` to `end` (the rest as `make_certs` makes)."""
@@ -102,11 +102,11 @@ def router(ca):
 
 @pytest.mark.parametrize("when", ["expired", "not yet valid"])
 def test_the_router_refuses_a_client_certificate_outside_its_validity(router, ca, tmp_path, when):
-    bad = issue(tmp_path / "bad", ca, "viewer", *VALIDITY[when])
+    bad = signed(tmp_path / "bad", ca, "viewer", *VALIDITY[when])
     with pytest.raises(zenoh.ZError, match=REFUSED):
         zenoh.open(_raw_client(router, bad, "viewer"))
     # The control: the same CA, name and extensions, valid dates: the router takes it.
-    good = issue(tmp_path / "good", ca, "viewer", *VALIDITY["valid"])
+    good = signed(tmp_path / "good", ca, "viewer", *VALIDITY["valid"])
     session = zenoh.open(_raw_client(router, good, "viewer"))
     try:
         assert list(session.info.routers_zid())
@@ -115,7 +115,7 @@ def test_the_router_refuses_a_client_certificate_outside_its_validity(router, ca
 
 
 def test_a_client_refuses_a_router_whose_certificate_expired(ca, tmp_path):
-    stale = issue(tmp_path / "router", ca, "router", *VALIDITY["expired"], names=("localhost", "127.0.0.1"))
+    stale = signed(tmp_path / "router", ca, "router", *VALIDITY["expired"], names=("localhost", "127.0.0.1"))
     port = free_port()
     session = zenoh.open(_router_config("tls", port, stale))
     try:
@@ -130,7 +130,7 @@ def test_a_client_refuses_a_router_whose_certificate_expired(ca, tmp_path):
     ("not yet valid", r"is not valid before \d{4}-\d\d-\d\d .* \(this host's clock"),
 ])
 def test_open_session_refuses_its_own_certificate_outside_its_validity_naming_the_file(ca, tmp_path, when, says):
-    bad = issue(tmp_path / "bad", ca, "viewer", *VALIDITY[when])
+    bad = signed(tmp_path / "bad", ca, "viewer", *VALIDITY[when])
     where = re.escape(str(bad / "viewer.pem"))
     with pytest.raises(ConfigError, match=rf"^bus\.tls_dir: certificate of 'viewer' {where} {says}"):
         open_session(_bus_cfg(free_port(), bad, timeout_ms=1000), "viewer")
@@ -148,7 +148,7 @@ def test_open_session_refuses_an_expired_ca_certificate(tmp_path):
             .sign(key, hashes.SHA256()))
     (d / "ca.pem").write_bytes(cert.public_bytes(PEM))
     _write_key(d / "ca-key.pem", key)
-    issue(d, d, "viewer", *VALIDITY["valid"])
+    signed(d, d, "viewer", *VALIDITY["valid"])
     where = re.escape(str(d / "ca.pem"))
     with pytest.raises(ConfigError, match=rf"^bus\.tls_dir: CA certificate {where} expired on "):
         open_session(_bus_cfg(free_port(), d, timeout_ms=1000), "viewer")
@@ -159,14 +159,14 @@ def test_open_session_refuses_an_expired_ca_certificate(tmp_path):
 def test_d3f_certs_renews_an_expired_identity_certificate_and_keeps_valid_ones(tmp_path):
     d = tmp_path / "certs"
     security.make_certs(d, ["viewer", "planner"])
-    issue(d, d, "viewer", *VALIDITY["expired"])
+    signed(d, d, "viewer", *VALIDITY["expired"])
     kept = (d / "planner.pem").read_bytes()
     assert security.certificate_problem(d / "viewer.pem").startswith(f"{d / 'viewer.pem'} expired on ")
     security.make_certs(d, ["viewer", "planner"])
     assert security.certificate_problem(d / "viewer.pem") == ""
     assert (d / "planner.pem").read_bytes() == kept
     # On a host without the CA key nothing can be renewed: it says which certificate is out of date.
-    issue(d, d, "planner", *VALIDITY["not yet valid"])
+    signed(d, d, "planner", *VALIDITY["not yet valid"])
     (d / "ca-key.pem").unlink()
     with pytest.raises(ValueError, match=rf"cannot make certificates for \['planner'\].*"
                                          rf"\({re.escape(str(d / 'planner.pem'))} is not valid before "):
