@@ -35,8 +35,8 @@ def thread_budget(threads: int) -> int:
 
     Several numeric processes on one host each default to a pool per core, and the pools spin against each
     other: measured on 2 cores, fusion of one frame set took 1.2 s alone and 4.4–4.9 s beside two busy loops
-    with default pools. torch keeps the intra-op count per thread, so a service applies it in every thread
-    that runs numeric work (`service_main` does it in the main and the worker thread)."""
+    with default pools. OpenMP keeps its thread count per calling thread, so a service applies the budget in
+    every thread that runs numeric work (`service_main` does it in the main and the worker thread)."""
     if threads < 0:
         raise ValueError(f"threads must be 0 (library defaults) or a positive count, got {threads}")
     if threads == 0:
@@ -302,7 +302,7 @@ def service_main(name: str, config_cls, run, argv: list[str] | None = None,
 
     def work():
         try:
-            thread_budget(threads)  # torch's intra-op count is per thread
+            thread_budget(threads)  # OpenMP's thread count belongs to the calling thread
             run(cfg, stop)
         except BaseException as exc:  # handed to the main thread, which decides the exit
             failure.append(exc)
