@@ -183,6 +183,35 @@ def test_layer_table_holds_each_map_inside_a_zero_border(rng):
         assert int(layer.offsets[-1, 0]) + (3 + 2) * (4 + 2) == layer.table.shape[0]
 
 
+@pytest.mark.parametrize("tabled", [True, False])
+def test_window_layers_sample_like_the_whole_zero_padded_map(rng, tabled):
+    """A map given as the window outside which it is zero samples like the whole map in a table: windows inside,
+    at and across the corners of maps of the image's and of other resolutions, read-only float16 windows, a scale."""
+    views = random_views(rng, k=3)
+    full, wins, origins = [], [], []
+    for i, v in enumerate(views):
+        h, w = v.depth_m.shape if i != 1 else (9, 11)  # view 1: a coarser map than its image
+        m = np.zeros((h, w, 4), np.float32)
+        r0, c0 = [(0, 0), (2, 3), (h - 5, w - 6)][i]
+        win = rng.uniform(0, 1, (5, 6, 4)).astype(np.float32)
+        m[r0:r0 + 5, c0:c0 + 6] = win
+        full.append(m)
+        wins.append(np.frombuffer(win.astype(np.float16).tobytes(), np.float16).reshape(win.shape))  # read-only
+        origins.append((r0, c0))
+    field = DescriptorField(views)
+    field.add_layer("table", [m.astype(np.float16).astype(np.float32) * 0.5 for m in full])
+    field.add_window_layer("window", wins, origins, [m.shape[:2] for m in full], tabled=tabled, scale=0.5)
+    pts = rng.uniform(-0.4, 0.4, (3000, 3))
+    s = field.evaluate(pts, layers=("table", "window"))
+    assert s.layers["window"].dtype == torch.float32 and s.valid.float().mean() > 0.3
+    np.testing.assert_allclose(s.layers["window"].numpy(), s.layers["table"].numpy(), atol=1e-6)
+    assert float(s.layers["table"].abs().sum()) > 1
+    one = field.sample_in_view("window", pts, np.full(len(pts), 2))
+    np.testing.assert_allclose(one.numpy(), field.sample_in_view("table", pts, np.full(len(pts), 2)).numpy(), atol=1e-6)
+    with pytest.raises(ValueError, match="does not fit"):
+        field.add_window_layer("bad", wins, [(0, 0), (0, 0), (100, 0)], [m.shape[:2] for m in full])
+
+
 def test_gradients_flow_to_points(rng):
     views = random_views(rng)
     field = DescriptorField(views)

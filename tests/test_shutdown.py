@@ -28,8 +28,8 @@ RIG = "shutdown"
 STOP_BOUND_S = 1.5  # the services promise 1 s; the rest is slack for a loaded test machine
 
 
-# A 2 m × 2 m × 1 m box at the 8 mm coarse step is ~8 M field evaluations before the first refinement:
-# many seconds of work for one frame set on a CPU.
+# A 2 m × 2 m × 1 m box at the 8 mm coarse step is ~8 M field evaluations before the first refinement of the
+# box keypoint path: many seconds of work for one frame set on a CPU (the default surface path takes ~0.3 s).
 HEAVY_BOUNDS = [-1, 1, -1, 1, -0.5, 0.5]  # world metres
 
 
@@ -98,7 +98,7 @@ def test_field_evaluation_and_sampling_honour_the_stop_hook(synth_scene):
 
     t0 = time.monotonic()
     with pytest.raises(Cancelled):
-        FrameSetFuser(FusionServiceConfig(bounds=HEAVY_BOUNDS))(entry, should_stop=stop_after_five)
+        FrameSetFuser(FusionServiceConfig(bounds=HEAVY_BOUNDS, keypoints="box"))(entry, should_stop=stop_after_five)
     assert len(polls) == 6  # it stopped at the first poll that said so
     assert time.monotonic() - t0 < 5.0  # the whole set takes far longer
     with pytest.raises(Cancelled):
@@ -115,7 +115,7 @@ def test_fusion_run_returns_soon_after_stop_mid_frame_set(synth_scene, caplog):
     beats, got = [], []
     hub.subscribe(keys.heartbeat(RIG, "fusion"), lambda k, m: beats.append(m), expected=Heartbeat)
     hub.subscribe(keys.keypoints(RIG), lambda k, m: got.append(m), expected=KeypointSet)
-    cfg = FusionServiceConfig(rig=RIG, bounds=HEAVY_BOUNDS,
+    cfg = FusionServiceConfig(rig=RIG, bounds=HEAVY_BOUNDS, keypoints="box",
                               bus=BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]))
     stop = threading.Event()
     worker = threading.Thread(target=run_fusion, args=(cfg, stop), daemon=True)
@@ -148,7 +148,7 @@ def test_fusion_service_stops_mid_frame_set_on_sigterm(synth_scene):
     hub.subscribe(keys.heartbeat(RIG, "fusion"), lambda k, m: beats.append(m), expected=Heartbeat)
     hub.subscribe(keys.keypoints(RIG), lambda k, m: got.append(m), expected=KeypointSet)
     service = _Process([sys.executable, "-m", "shared.cli", "service", "fusion",
-                        "--set", f"rig={RIG}", "--set", f"bounds={HEAVY_BOUNDS}",
+                        "--set", f"rig={RIG}", "--set", f"bounds={HEAVY_BOUNDS}", "--set", "keypoints=box",
                         "--set", f'bus.connect=["tcp/127.0.0.1:{port}"]', "--set", 'bus.listen=["tcp/127.0.0.1:0"]'])
     try:
         assert wait_for(lambda: beats, 60), service.output()

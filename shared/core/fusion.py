@@ -18,6 +18,9 @@ padding_mode="zeros")` on the grid g = u/(W−1)·2−1, v/(H−1)·2−1):
 
 The fast path gathers the four bilinear corners of every valid view from channel-last tables with one
 weighted `embedding_bag` per chunk of points, so no (views × points × channels) intermediate is ever built.
+Window layers (`add_window_layer`) keep each view's map as given, or only the window of it that is not zero, and
+gather from it directly: no table is built, which suits maps sampled at few points (descriptors at keypoints)
+or mostly zero (instance masks dilated around their objects).
 """
 
 from __future__ import annotations
@@ -91,6 +94,29 @@ class _Layer:
     half: torch.Tensor  # (K, 2) float ((h_k − 1)/2, (w_k − 1)/2): grid_sample's un-normalisation factors
     border: torch.Tensor  # (K, 1) float b_k
     stride: torch.Tensor  # (K, 1) long w_k + 2b_k, rows of the bordered map
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.table.dtype
+
+    @property
+    def channels(self) -> int:
+        return int(self.table.shape[1])
+
+
+@dataclass
+class _WindowLayer:
+    origins: torch.Tensor  # (K, 2) long (row, col) of each window's first cell in its map
+    size: torch.Tensor  # (K, 2) long (h_k, w_k) of each window
+    half: torch.Tensor  # (K, 2) float ((H_k − 1)/2, (W_k − 1)/2) of the whole maps: grid_sample's factors
+    dtype: torch.dtype  # what sampling returns
+    channels: int
+    scale: float  # a factor on the windows' values (applied to the table, or after gathering)
+    # Tabled: the windows one after another in one table (Σ h_k·w_k + 1, C) of `dtype`, the last row zero, taps
+    # outside a window reading it. Untabled: each view's window (h_k, w_k, C) as given, gathered per view.
+    table: torch.Tensor | None = None
+    offsets: torch.Tensor | None = None  # (K, 1) long, first row of each window in the table
+    windows: list | None = None
 
 
 class DescriptorField:
@@ -193,12 +219,65 @@ class DescriptorField:
             torch.tensor([[b] for _, _, b in sizes], dtype=torch.float32, device=dev),
             torch.tensor([[w + 2 * b] for _, w, b in sizes], dtype=torch.long, device=dev))
 
+    def add_window_layer(self, name: str, windows: Sequence, origins=None, map_shapes=None,
+                         dtype: torch.dtype = torch.float32, tabled: bool = True, scale: float = 1.0) -> None:
+        """Register per-view maps that are zero outside one window each.
+
+        windows: per view (h_k, w_k, C), numpy or torch, any float dtype; origins: per view (row, col) of the
+        window's first cell in its map (default (0, 0)); map_shapes: per view (H_k, W_k) of the whole map
+        (default: the window itself, i.e. the window is the map). The whole map is sampled like `add_layer`'s
+        maps (bilinear on the image grid, corner cells at the corner pixels, zero padding) and reads 0 outside
+        its window; sampling returns `dtype`. Tabled, the windows are copied into one table (as `add_layer`,
+        but only the windows: cheap for masks that are zero away from their objects). Untabled, they are kept
+        as given (no copy on the CPU) and gathered per view in float32: for maps sampled at few points, such
+        as descriptors at the keypoints. `scale`: a factor on the maps' values (1/255 for 8-bit colour).
+        """
+        if len(windows) != self.num_views:
+            raise ValueError(f"layer {name}: {len(windows)} windows for {self.num_views} views")
+        origins = [(0, 0)] * self.num_views if origins is None else [tuple(int(x) for x in o) for o in origins]
+        tensors, shapes, channels = [], [], None
+        for i, m in enumerate(windows):
+            t = torch.from_numpy(m) if isinstance(m, np.ndarray) and not m.flags.writeable else torch.as_tensor(m)
+            if t.ndim != 3:
+                raise ValueError(f"layer {name}, view {i}: window must be (h, w, C), got {tuple(t.shape)}")
+            if channels is None:
+                channels = int(t.shape[2])
+            elif t.shape[2] != channels:
+                raise ValueError(f"layer {name}, view {i}: {t.shape[2]} channels, view 0 has {channels}")
+            full = tuple(t.shape[:2]) if map_shapes is None else tuple(int(x) for x in map_shapes[i])
+            r0, c0 = origins[i]
+            if min(full) < 1 or r0 < 0 or c0 < 0 or r0 + t.shape[0] > full[0] or c0 + t.shape[1] > full[1]:
+                raise ValueError(f"layer {name}, view {i}: window {tuple(t.shape[:2])} at {origins[i]} does not "
+                                 f"fit its map {full}")
+            tensors.append(t)
+            shapes.append(full)
+        dev = self.device
+        layer = _WindowLayer(torch.tensor(origins, dtype=torch.long, device=dev),
+                             torch.tensor([tuple(t.shape[:2]) for t in tensors], dtype=torch.long, device=dev),
+                             torch.tensor([((h - 1) / 2, (w - 1) / 2) for h, w in shapes], dtype=torch.float32,
+                                          device=dev), dtype, channels, float(scale))
+        if tabled:
+            sizes = [t.shape[0] * t.shape[1] for t in tensors]
+            table = torch.empty(sum(sizes) + 1, channels, dtype=dtype, device=dev)
+            start = 0
+            for t, n in zip(tensors, sizes):
+                table[start:start + n] = t.reshape(n, channels)
+                start += n
+            if scale != 1.0:
+                table.mul_(scale)
+            table[-1] = 0
+            layer.table = table
+            layer.offsets = torch.tensor(np.cumsum([0] + sizes[:-1]), dtype=torch.long, device=dev)[:, None]
+        else:
+            layer.windows = [t.to(dev) for t in tensors]
+        self._layers[name] = layer
+
     @property
     def layer_names(self) -> list[str]:
         return list(self._layers)
 
     def layer_channels(self, name: str) -> int:
-        return int(self._layers[name].table.shape[1])
+        return self._layers[name].channels
 
     # -- evaluation ---------------------------------------------------------------------------------------
     def _project(self, pts: torch.Tensor):
@@ -266,9 +345,11 @@ class DescriptorField:
                 out[name] = self._sample_layer(self._layers[name], gx, gy, coef)
         return dist, valid, out, details
 
-    def _sample_layer(self, layer: _Layer, gx, gy, coef) -> torch.Tensor:
+    def _sample_layer(self, layer, gx, gy, coef) -> torch.Tensor:
         """Bilinear samples of `layer` on the grid gx, gy (K, n) (see `_project`), weighted per view by
         coef (K, n) and summed over views: (n, C). Like grid_sample(align_corners=True, padding_mode="zeros")."""
+        if isinstance(layer, _WindowLayer):
+            return self._sample_windows(layer, gx, gy, coef)
         # Map coordinates as grid_sample un-normalises them, shifted by the border into the bordered map.
         x = (gx + 1) * layer.half[:, 1, None] + layer.border
         y = (gy + 1) * layer.half[:, 0, None] + layer.border
@@ -287,6 +368,44 @@ class DescriptorField:
         idx = idx.transpose(0, 1).reshape(n, -1)
         wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
         return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
+
+    @staticmethod
+    def _sample_windows(layer: _WindowLayer, gx, gy, coef) -> torch.Tensor:
+        """`_sample_layer` for a window layer: the four taps of every view weighted as `_sample_layer` weights
+        them; taps outside a window read 0 (the map is zero there, and outside the map)."""
+        x = (gx + 1) * layer.half[:, 1, None]
+        y = (gy + 1) * layer.half[:, 0, None]
+        x0 = torch.floor(x)
+        y0 = torch.floor(y)
+        fx = x - x0
+        fy = y - y0
+        ax = fx * coef
+        bx = coef - ax
+        ry = 1 - fy
+        wts = torch.stack([bx * ry, ax * ry, bx * fy, ax * fy], dim=-1)  # (K, n, 4)
+        col = x0.long() - layer.origins[:, 1, None]
+        row = y0.long() - layer.origins[:, 0, None]
+        cols = torch.stack([col, col + 1, col, col + 1], dim=-1)
+        rows = torch.stack([row, row, row + 1, row + 1], dim=-1)
+        h = layer.size[:, 0, None, None]
+        w = layer.size[:, 1, None, None]
+        ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        local = rows * w + cols
+        n = gx.shape[1]
+        if layer.table is not None:
+            idx = torch.where(ok, local + layer.offsets[:, :, None], layer.table.shape[0] - 1)
+            idx = idx.transpose(0, 1).reshape(n, -1)
+            wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
+            return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
+        out = torch.zeros(n, layer.channels, dtype=torch.float32, device=gx.device)
+        wts = torch.where(ok, wts, 0.0)
+        for k, win in enumerate(layer.windows):
+            flat = win.reshape(-1, layer.channels)
+            taps = flat[torch.where(ok[k], local[k], 0).reshape(-1)].to(torch.float32).view(n, 4, layer.channels)
+            out += (taps * wts[k, :, :, None]).sum(1)
+        if layer.scale != 1.0:
+            out *= layer.scale
+        return out.to(layer.dtype)
 
     def evaluate(self, points, layers: Sequence[str] = (), details: bool = False) -> FieldSample:
         """Evaluate at points (N, 3) world metres (numpy or torch). Returns float32 dist, bool valid and the
@@ -314,7 +433,7 @@ class DescriptorField:
         valid = torch.empty(n, dtype=torch.bool, device=dev)
         occ = torch.empty(n, dtype=torch.bool, device=dev) if details else None
         closest = torch.empty(n, dtype=torch.float32, device=dev) if details else None
-        out = {name: torch.empty(n, self.layer_channels(name), dtype=self._layers[name].table.dtype, device=dev)
+        out = {name: torch.empty(n, self.layer_channels(name), dtype=self._layers[name].dtype, device=dev)
                for name in layers}
         for s in range(0, n, step):
             self.check_stop()
@@ -362,7 +481,7 @@ class DescriptorField:
         pts = torch.as_tensor(points).to(self.device, torch.float32)
         views = torch.as_tensor(view_index, dtype=torch.long, device=self.device)
         layer = self._layers[name]
-        out = torch.empty(pts.shape[0], layer.table.shape[1], dtype=layer.table.dtype, device=self.device)
+        out = torch.empty(pts.shape[0], layer.channels, dtype=layer.dtype, device=self.device)
         step = max(1, self.chunk_points)
         for s in range(0, pts.shape[0], step):
             _, gx, gy, inside, _ = self._project(pts[s:s + step])
@@ -383,4 +502,8 @@ def labels_to_probs(label_map: np.ndarray, num_instances: int) -> np.ndarray:
         raise ValueError(f"label map must be (H, W), got {lm.shape}")
     if lm.size and (lm.min() < 0 or lm.max() > num_instances):
         raise ValueError(f"labels must lie in 0..{num_instances}, got {lm.min()}..{lm.max()}")
-    return np.eye(num_instances + 1, dtype=np.float32)[lm]
+    # One comparison per channel into a zeroed array: about half the time of gathering rows of an identity.
+    out = np.zeros(lm.shape + (num_instances + 1,), np.float32)
+    for k in range(num_instances + 1):
+        out[..., k] = lm == k
+    return out

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 
 import numpy as np
+import torch
 
 from shared.config import BusConfig
 from shared.core.fusion import DescriptorField, View, labels_to_probs
-from shared.core.keypoints import KeypointResult, extract_keypoints
+from shared.core.keypoints import KeypointResult, extract_keypoints, extract_keypoints_box
 from shared.messages import FeatureMap, InstanceMasks, RgbdFrame
 from shared.pipeline.extraction import PER_VIEW
 
@@ -34,6 +36,10 @@ class FusionServiceConfig:
     # Keypoint descriptors: "color" (fused RGB), "bus" (FeatureMap messages of the extraction pool, one per
     # camera and frame), or a feature backend computed here, e.g. {"type": "daisy"}.
     features: object = "color"
+    # How keypoints are found: "surface" (from the cells the depth pixels of each instance name) or "box"
+    # (coarse-to-fine over the whole bounds; ~7× the CPU, the same accepted points: the reference it is checked
+    # and benchmarked against, and a frame set whose work grows with the bounds).
+    keypoints: str = "surface"
     # Distinct instances one frame set may hold (union over cameras). Per-view probability maps cost
     # H·W·(max_instances + 1)·4 bytes each, so this, not what a message claims, bounds fusion memory.
     max_instances: int = 64
@@ -61,6 +67,8 @@ class FusionServiceConfig:
             raise ValueError(f"max_depth_m must be positive and finite, got {self.max_depth_m}")
         if self.max_image_pixels < 1:
             raise ValueError(f"max_image_pixels must be at least 1, got {self.max_image_pixels}")
+        if self.keypoints not in ("surface", "box"):
+            raise ValueError(f"keypoints must be 'surface' or 'box', got {self.keypoints!r}")
         if isinstance(self.features, str) and self.features not in ("color", "bus"):
             raise ValueError(f"features must be 'color', 'bus' or a feature backend mapping {{type: ...}}, "
                              f"got {self.features!r}")
@@ -185,21 +193,30 @@ def _consensus_masks(cfg: FusionServiceConfig, entry: dict, views: list) -> tupl
 
 
 class FrameSetFuser:
-    """The core work of the service for one complete frame set, with the configured backends."""
+    """The core work of the service for one complete frame set, with the configured backends and keypoint path
+    (`cfg.keypoints`: "surface", `extract_keypoints`; "box", `extract_keypoints_box` with every per-view map copied
+    into a table as before)."""
 
     def __init__(self, cfg: FusionServiceConfig):
         from shared.perception.features import make_feature_backend
         from shared.perception.masks import make_mask_backend
 
+        if cfg.keypoints not in ("surface", "box"):
+            raise ValueError(f"keypoints must be 'surface' or 'box', got {cfg.keypoints!r}")
         self.cfg = cfg
         self.mask_backend = None if cfg.masks == "bus" else make_mask_backend(cfg.masks)
         self.feature_backend = None if cfg.features in ("color", "bus") else make_feature_backend(cfg.features)
 
-    def __call__(self, entry: dict, warn=None, should_stop=None) -> FusedSet:
+    def __call__(self, entry: dict, warn=None, should_stop=None, profile: dict | None = None,
+                 keep_accepted: bool = False) -> FusedSet:
         """Fuse one complete frame set {(camera, part): message}. Raises ValueError naming what is wrong with
         a set that cannot be fused; `warn(text)` hears about problems that still leave a usable set.
-        `should_stop()` returning True aborts the work with Cancelled within one chunk of points."""
+        `should_stop()` returning True aborts the work with Cancelled within one chunk of points. `profile`: a
+        dict that gains the CPU seconds (time.process_time) of "assembly" (views, masks, the field and its
+        layers) and of each keypoint stage (shared.core.keypoints.STAGES). `keep_accepted`: the keypoints also
+        hold every point the filter accepted (`KeypointResult.accepted`)."""
         cfg = self.cfg
+        t0 = time.process_time()
         views, blind = [], []
         for cam in cfg.cameras:
             f: RgbdFrame = entry[(cam, "rgbd")]
@@ -228,24 +245,35 @@ class FrameSetFuser:
             names = list(results[0].labels) if results else []
             labels = [names[i] if i < len(names) else f"instance_{i + 1}" for i in range(num)]
             ids = np.arange(1, num + 1, dtype=np.int32)
+        box = cfg.keypoints == "box"
         # The colour layer only when colour is the descriptor (the mask backends above still see the colour).
-        field = DescriptorField(views if cfg.features == "color" else [dataclasses.replace(v, color=None) for v in views],
-                                mu=cfg.mu, device=cfg.device)
+        field = DescriptorField(views if (box and cfg.features == "color") else
+                                [dataclasses.replace(v, color=None) for v in views], mu=cfg.mu, device=cfg.device)
         field.should_stop = should_stop
         field.check_stop()
-        layer = "color"
-        if cfg.features == "bus":
-            field.add_layer("feats", bus_features(cfg.cameras, entry))
-            layer = "feats"
-        elif self.feature_backend is not None:
-            feats = []
-            for v in views:  # a backend may take seconds per image: check for a stop between them
-                field.check_stop()
-                feats.append(self.feature_backend.extract(v.color).feats)
-            field.add_layer("feats", feats)
-            layer = "feats"
-        res = extract_keypoints(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
-                                feature_layer=layer)
+        layer = "feats"
+        if cfg.features == "color":
+            layer = "color"
+            if not box:  # descriptors are sampled at the keypoints only: no per-set table of every image
+                field.add_window_layer("color", [v.color for v in views], dtype=torch.float32, tabled=False,
+                                       scale=1 / 255)
+        else:
+            if cfg.features == "bus":
+                feats = bus_features(cfg.cameras, entry)
+            else:
+                feats = []
+                for v in views:  # a backend may take seconds per image: check for a stop between them
+                    field.check_stop()
+                    feats.append(self.feature_backend.extract(v.color).feats)
+            if box:
+                field.add_layer("feats", feats)
+            else:
+                field.add_window_layer("feats", feats, tabled=False)
+        if profile is not None:
+            profile["assembly"] = profile.get("assembly", 0.0) + time.process_time() - t0
+        extract = extract_keypoints_box if box else extract_keypoints
+        res = extract(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
+                      feature_layer=layer, keep_accepted=keep_accepted, profile=profile)
         return FusedSet(res, labels, ids)
 
 
