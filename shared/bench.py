@@ -568,6 +568,8 @@ def run(suite: str, quick: bool = False, reference: bool = False, data: str | No
         results["recording"] = bench_recording(quick)
     if suite in ("pipeline", "all"):
         results["pipeline"] = bench_pipeline(quick, variants=variants)
+    if suite in ("gpu", "all"):
+        results["gpu"] = bench_gpu(quick)
     return results
 
 
@@ -648,6 +650,8 @@ def print_results(results: dict) -> None:
         print(f"daisy vs classical: {r['accuracy_ratio']:.2f}× the accuracy, {r['speed_ratio']:.2f}× the images/s")
     if results.get("pipeline"):
         print_pipeline(results["pipeline"])
+    if results.get("gpu"):
+        print_gpu(results["gpu"])
     tr = results.get("tracking")
     if tr:
         print(f"\ntracking: {tr['instances']} instances × {tr['keypoints'] // tr['instances']} keypoints, "
@@ -1076,6 +1080,8 @@ def sim_frame_set(seed: int = 0) -> tuple[list[View], list[np.ndarray]]:
     """One capture of the simulated tabletop with three objects (`FUSION_SET_OBJECTS`) by its four 480×640
     cameras, with deploy/services/sim.yaml's depth noise (1 mm at 1 m, growing with depth²) and holes (0.2 % of
     pixels): Views (world→camera extrinsics) and the sim-oracle segmentations (H, W) int32, instances 1..3."""
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render offscreen (read when mujoco is imported)
     from shared.sim.objects import make_object
     from shared.sim.tasks import quat_z
     from shared.sim.world import SimConfig, SimWorld
@@ -1242,6 +1248,75 @@ def print_fusion_set(fs: dict) -> None:
               + " mm; candidates " + ", ".join(f"{r['candidates_box']} → {r['candidates_new']}" for r in per))
 
 
+def bench_gpu(quick: bool = False) -> dict:
+    """On a CUDA device: DINOv2 ViT-L/14 in float16 on 480×640 images (a 672×896 input, 48×64×1024 maps), images/s
+    with the maps' copy back to the host, as a worker publishes them; the weights are random, from a Dinov2Config of
+    ViT-L/14's size (none can be downloaded here; the arithmetic is the model's). Then frame sets/s of the fusion
+    stage on the device (device: cuda, the code path the CPU runs) for one 4-camera frame set of the simulator with
+    those maps as the pool's FeatureMaps and sim-oracle masks, 3 instances × 100 keypoints, decode included; and the
+    same set on the CPU in one thread. Without a CUDA device: {"skipped": why}, nothing measured."""
+    import tempfile
+
+    if not torch.cuda.is_available():
+        return {"skipped": "no CUDA device here (torch.cuda.is_available() is false): nothing measured"}
+    from transformers import Dinov2Config, Dinov2Model
+
+    from shared.codec import decode
+    from shared.perception.features import Dinov2Features
+    from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig
+
+    out: dict = {"device": torch.cuda.get_device_name(0), "image": [480, 640]}
+    views, segs = sim_frame_set()
+    with tempfile.TemporaryDirectory() as d:
+        torch.manual_seed(0)
+        Dinov2Model(Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16,
+                                 intermediate_size=4096)).save_pretrained(d)
+        backend = Dinov2Features(d, device="cuda", dtype="float16")
+        for v in views:  # warm-up: kernels, allocator
+            backend.extract(v.color)
+        n = 8 if quick else 40
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for i in range(n):
+            res = backend.extract(views[i % len(views)].color)
+        out["dinov2_vit_l14_fp16_images_per_s"] = n / (time.perf_counter() - t0)
+        out["dinov2_map"] = list(res.feats.shape)
+        blobs = frame_set_blobs(views, segs, backend)
+        backend = None
+    torch.cuda.empty_cache()
+    cams = [v.camera_id for v in views]
+    threads = torch.get_num_threads()
+    try:
+        for device in ("cuda", "cpu"):
+            if device == "cpu":
+                torch.set_num_threads(1)
+            fuser = FrameSetFuser(FusionServiceConfig(cameras=cams, features="bus", masks="bus", per_instance=100,
+                                                      device=device))
+            sets = 3 if quick else 10
+            for rep in range(sets + 1):
+                if rep == 1:  # the first set warms up
+                    torch.cuda.synchronize()
+                    t0 = time.perf_counter()
+                fused = fuser({k: decode(b) for k, b in blobs.items()})
+            torch.cuda.synchronize()
+            out[f"fusion_{device}_sets_per_s"] = sets / (time.perf_counter() - t0)
+            out[f"fusion_{device}_keypoints"] = int(len(fused.keypoints.points))
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def print_gpu(g: dict) -> None:
+    if "skipped" in g:
+        print(f"\ngpu: skipped: {g['skipped']}")
+        return
+    print(f"\ngpu ({g['device']}): DINOv2 ViT-L/14 float16 (random weights from a Dinov2Config of ViT-L/14's size) "
+          f"{g['dinov2_vit_l14_fp16_images_per_s']:.1f} images/s on {g['image'][0]}×{g['image'][1]} (maps "
+          f"{'×'.join(map(str, g['dinov2_map']))}, copied to the host); fusion of a 4-camera frame set with those maps "
+          f"(sim-oracle masks, {g['fusion_cuda_keypoints']} keypoints): {g['fusion_cuda_sets_per_s']:.1f} sets/s on the "
+          f"GPU, {g['fusion_cpu_sets_per_s']:.1f} sets/s on the CPU in one thread")
+
+
 def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: float = 2.0,
                    feature_dtype: str = "float16", variants: list[str] | None = None) -> dict:
     """The closed loop's perception as real processes: `d3f service dispatcher`, N × `d3f service extractor`
@@ -1253,7 +1328,8 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     all without) and worker count: capacity (sets/s with 2 sets outstanding; not with `quick`) and the cameras'
     rate, with latency capture → features / keypoints / tracks (median, p95), its split into compute, waiting
     and transport (encode + send + receive + decode of every hop on the critical path), CPU and memory per
-    process."""
+    process. Before all that, one frame set of the simulator through the fusion stage, box path against
+    surface-seeded path, stage by stage (`bench_fusion_set`)."""
     import tempfile
 
     from shared.core.synth import SynthScene
@@ -1266,6 +1342,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     views, segs = scene.views()
     seconds = 4.0 if quick else 10.0
     strides = sorted({PIPELINE_VARIANTS[v]["stride"] for v in variants})
+    fusion_set = bench_fusion_set(quick)
     stage_costs = _stage_costs(views, segs, strides, repeats=1 if quick else 3)
     log_dir = Path(tempfile.mkdtemp(prefix="d3f-bench-pipeline-"))
     port = _free_port()
@@ -1274,7 +1351,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     out = {"cameras": len(views), "image": list(views[0].color.shape[:2]), "backend": "daisy",
            "feature_dtype": feature_dtype, "camera_rate_hz": camera_rate_hz, "logs": str(log_dir),
            "targets": PIPELINE_TARGETS, "variants": {}, "load_average_1min_at_start": os.getloadavg()[0],
-           "stage_cpu_ms": stage_costs}
+           "stage_cpu_ms": stage_costs, "fusion_set": fusion_set}
     running = {"stride": None, "tracker": None}
     started = 0
     try:
@@ -1377,6 +1454,8 @@ def print_pipeline(pl: dict) -> None:
               f"{c['frame_encode']:.1f}, decode {c['frame_decode']:.1f} ms; fusion {c['fusion_per_set']:.0f} ms per "
               f"set; tracker {c['tracker_bus_per_set']:.0f} ms per set with the pool's maps, "
               f"{c['tracker_daisy_per_set']:.0f} ms computing DAISY itself")
+    if pl.get("fusion_set"):
+        print_fusion_set(pl["fusion_set"])
     for vname, var in pl["variants"].items():
         print(f"  variant {vname}: {var['about']} (DAISY stride {var['stride']}, tracker {' '.join(var['tracker'])})")
         for n, phases in var["workers"].items():

@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
     p.add_argument("suite", choices=["fusion", "sim", "perception", "descriptor", "tracking", "planning", "recording",
-                                     "pipeline", "all"])
+                                     "pipeline", "gpu", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.add_argument("--reference", action="store_true",

@@ -350,31 +350,36 @@ class DescriptorField:
         coef (K, n) and summed over views: (n, C). Like grid_sample(align_corners=True, padding_mode="zeros")."""
         if isinstance(layer, _WindowLayer):
             return self._sample_windows(layer, gx, gy, coef)
-        # Map coordinates as grid_sample un-normalises them, shifted by the border into the bordered map.
-        x = (gx + 1) * layer.half[:, 1, None] + layer.border
-        y = (gy + 1) * layer.half[:, 0, None] + layer.border
+        # Map coordinates as grid_sample un-normalises them, shifted by the border into the bordered map. Worked
+        # point-major ((n, K) views of the (K, n) inputs): the (n, K, 4) taps come out in the layout embedding_bag
+        # reads, with no transposing copy.
+        gx, gy, coef = gx.T, gy.T, coef.T
+        x = (gx + 1) * layer.half[:, 1] + layer.border[:, 0]
+        y = (gy + 1) * layer.half[:, 0] + layer.border[:, 0]
         x0 = torch.floor(x)
         y0 = torch.floor(y)
         fx = x - x0
         fy = y - y0
-        row = layer.stride
-        i00 = layer.offsets + y0.long() * row + x0.long()
-        idx = torch.stack([i00, i00 + 1, i00 + row, i00 + row + 1], dim=-1)  # (K, n, 4)
+        row = layer.stride[:, 0]
+        i00 = layer.offsets[:, 0] + y0.long() * row + x0.long()
+        idx = torch.stack([i00, i00 + 1, i00 + row, i00 + row + 1], dim=-1)  # (n, K, 4)
         ax = fx * coef
         bx = coef - ax
         ry = 1 - fy
         wts = torch.stack([bx * ry, ax * ry, bx * fy, ax * fy], dim=-1)
-        n = gx.shape[1]
-        idx = idx.transpose(0, 1).reshape(n, -1)
-        wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
+        n = gx.shape[0]
+        idx = idx.view(n, -1)
+        wts = wts.view(n, -1).to(layer.table.dtype)
         return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
 
     @staticmethod
     def _sample_windows(layer: _WindowLayer, gx, gy, coef) -> torch.Tensor:
         """`_sample_layer` for a window layer: the four taps of every view weighted as `_sample_layer` weights
-        them; taps outside a window read 0 (the map is zero there, and outside the map)."""
-        x = (gx + 1) * layer.half[:, 1, None]
-        y = (gy + 1) * layer.half[:, 0, None]
+        them; taps outside a window read 0 (the map is zero there, and outside the map). Worked point-major
+        ((n, K) views of the (K, n) inputs), so the (n, K, 4) taps are built in the layout the gather reads."""
+        gx, gy, coef = gx.T, gy.T, coef.T
+        x = (gx + 1) * layer.half[:, 1]
+        y = (gy + 1) * layer.half[:, 0]
         x0 = torch.floor(x)
         y0 = torch.floor(y)
         fx = x - x0
@@ -382,27 +387,26 @@ class DescriptorField:
         ax = fx * coef
         bx = coef - ax
         ry = 1 - fy
-        wts = torch.stack([bx * ry, ax * ry, bx * fy, ax * fy], dim=-1)  # (K, n, 4)
-        col = x0.long() - layer.origins[:, 1, None]
-        row = y0.long() - layer.origins[:, 0, None]
+        wts = torch.stack([bx * ry, ax * ry, bx * fy, ax * fy], dim=-1)  # (n, K, 4)
+        col = x0.long() - layer.origins[:, 1]
+        row = y0.long() - layer.origins[:, 0]
+        h, w = layer.size[:, 0, None], layer.size[:, 1, None]
         cols = torch.stack([col, col + 1, col, col + 1], dim=-1)
         rows = torch.stack([row, row, row + 1, row + 1], dim=-1)
-        h = layer.size[:, 0, None, None]
-        w = layer.size[:, 1, None, None]
         ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         local = rows * w + cols
-        n = gx.shape[1]
+        n = gx.shape[0]
         if layer.table is not None:
-            idx = torch.where(ok, local + layer.offsets[:, :, None], layer.table.shape[0] - 1)
-            idx = idx.transpose(0, 1).reshape(n, -1)
-            wts = wts.transpose(0, 1).reshape(n, -1).to(layer.table.dtype)
-            return F.embedding_bag(idx, layer.table, per_sample_weights=wts, mode="sum")
+            idx = torch.where(ok, local + layer.offsets.view(1, -1, 1),
+                              layer.table.shape[0] - 1)
+            return F.embedding_bag(idx.view(n, -1), layer.table, per_sample_weights=wts.view(n, -1).to(
+                layer.table.dtype), mode="sum")
         out = torch.zeros(n, layer.channels, dtype=torch.float32, device=gx.device)
         wts = torch.where(ok, wts, 0.0)
         for k, win in enumerate(layer.windows):
             flat = win.reshape(-1, layer.channels)
-            taps = flat[torch.where(ok[k], local[k], 0).reshape(-1)].to(torch.float32).view(n, 4, layer.channels)
-            out += (taps * wts[k, :, :, None]).sum(1)
+            taps = flat[torch.where(ok[:, k], local[:, k], 0).reshape(-1)].to(torch.float32).view(n, 4, layer.channels)
+            out += (taps * wts[:, k, :, None]).sum(1)
         if layer.scale != 1.0:
             out *= layer.scale
         return out.to(layer.dtype)

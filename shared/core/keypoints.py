@@ -434,7 +434,8 @@ def _accept_cells(field: DescriptorField, grid: _BoxGrid, keys: torch.Tensor, di
     """The box path's tests on finest cells (keys (n,) at the last level): their ancestors' coarse tests, the
     bounds at every refined level, the final filter, the snap and the checks after it. `known`: per coarse level
     the ancestors tested so far, (sorted keys, passed), which this extends. Returns the accepted cells' keys
-    (m,), points (m, 3) (snapped when `snap`), instances (m,) and the number of field evaluations."""
+    (m,), points (m, 3) (snapped when `snap`), instances (m,), the number of field evaluations, and the keys
+    (f,) and fused distances (f,) metres of the cells the final filter saw (in the order of `keys`)."""
     last = grid.levels - 1
     idx = grid.unkey(keys, last)
     evaluated = 0
@@ -468,6 +469,7 @@ def _accept_cells(field: DescriptorField, grid: _BoxGrid, keys: torch.Tensor, di
     s = field.evaluate(pts, layers=(MASK_LAYER,), details=True)
     evaluated += pts.shape[0]
     stages.lap("field evaluations")
+    final_keys, final_dist = keys, s.dist
     probs = s.layers[MASK_LAYER].float()
     best = probs.argmax(1)
     sel = (s.valid & (s.dist.abs() < dist_thresh_m) & (s.closest_view_dist < dist_thresh_m) & wanted_lut[best]
@@ -483,7 +485,7 @@ def _accept_cells(field: DescriptorField, grid: _BoxGrid, keys: torch.Tensor, di
         good = ((own.argmax(1) == inst) & (own.gather(1, col)[:, 0] > 0.5)
                 & (fused.argmax(1) == inst) & (fused.gather(1, col)[:, 0] > prob_thresh))
         keys, pts, inst = keys[good], pts[good], inst[good]
-    return keys, pts, inst, evaluated
+    return keys, pts, inst, evaluated, final_keys, final_dist
 
 
 def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, instances=None,
@@ -514,28 +516,37 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     dilated = _dilated_mask_windows(field, masks, wanted, grid.steps, "_masks_window_")
     stages.lap("mask dilation")
 
-    # First the cells holding the seeds; then, for seeds whose cell yields nothing (where the fused distance
-    # crosses zero off the observed surface, or the box path's refinement stops short of the surface), the cells
-    # their rays cross within the band, a final step apart in camera depth.
+    # First the cells holding the seeds; then, for seeds whose cell yields nothing (mostly where the fused distance
+    # crosses zero off the observed surface, the views disagreeing by more than the band), the cells their rays
+    # cross within the band, a final step apart in camera depth. Deeper along the ray every view's distance falls,
+    # so where the cell's fused distance is beyond the band only that side is tried.
     idx, inside = grid.index_of(seeds)
     seed_keys = torch.where(inside, grid.key(idx, last), -1)
     tried = torch.unique(seed_keys[inside])
     known = [(torch.zeros(0, dtype=torch.long, device=dev), torch.zeros(0, dtype=torch.bool, device=dev))
              for _ in range(last)]
-    keys, pts, inst, evaluated = _accept_cells(field, grid, tried, dilated, wanted_lut, dist_thresh_m, prob_thresh,
-                                               snap, stages, known)
-    lost = ~torch.isin(seed_keys, keys)
+    keys, pts, inst, evaluated, seen, dist = _accept_cells(field, grid, tried, dilated, wanted_lut, dist_thresh_m,
+                                                           prob_thresh, snap, stages, known)
+    lost = inside & ~torch.isin(seed_keys, keys)
     reach = int(np.ceil(dist_thresh_m / grid.steps[-1])) - 1
-    offsets = [k * grid.steps[-1] for k in range(-reach, reach + 1) if k]
-    if offsets and bool(lost.any()):
-        along = (seeds[lost][:, None, :] + rays[lost][:, None, :]
-                 * torch.tensor(offsets, dtype=torch.float32, device=dev)[None, :, None]).reshape(-1, 3)
-        idx, inside = grid.index_of(along)
-        more = torch.unique(grid.key(idx[inside], last))
+    if reach > 0 and bool(lost.any()):
+        lost_keys = seed_keys[lost]
+        pos = torch.searchsorted(seen, lost_keys).clamp(max=max(len(seen) - 1, 0))
+        d0 = torch.where(seen[pos] == lost_keys, dist[pos], 0.0) if len(seen) else torch.zeros_like(lost_keys,
+                                                                                                      dtype=torch.float32)
+        side = torch.where(d0 >= dist_thresh_m, 1, torch.where(d0 <= -dist_thresh_m, -1, 0))
+        steps = torch.arange(1, reach + 1, device=dev, dtype=torch.float32) * grid.steps[-1]
+        along = []
+        for sign, which in ((1, side > 0), (-1, side < 0), (0, side == 0)):
+            offs = steps * sign if sign else torch.cat([-steps, steps])
+            along.append((seeds[lost][which][:, None, :] + rays[lost][which][:, None, :] * offs[None, :, None])
+                         .reshape(-1, 3))
+        idx, inside2 = grid.index_of(torch.cat(along))
+        more = torch.unique(grid.key(idx[inside2], last))
         more = more[~torch.isin(more, tried)]
         stages.lap("back-projection")
-        k2, p2, i2, e2 = _accept_cells(field, grid, more, dilated, wanted_lut, dist_thresh_m, prob_thresh, snap,
-                                       stages, known)
+        k2, p2, i2, e2, _, _ = _accept_cells(field, grid, more, dilated, wanted_lut, dist_thresh_m, prob_thresh, snap,
+                                             stages, known)
         keys, pts, inst = torch.cat([keys, k2]), torch.cat([pts, p2]), torch.cat([inst, i2])
         evaluated += e2
     # The box path's order of points, so that its thinning keeps the same point of a cell where both have it.
