@@ -367,59 +367,79 @@ def _most_probable(m: np.ndarray) -> np.ndarray:
     return label
 
 
-def _surface_seeds(field: DescriptorField, masks: list[np.ndarray], wanted: list[int]):
+def _instance_boxes(masks: list[np.ndarray], wanted: list[int]) -> list[tuple | None]:
+    """Per view the mask cells (r0, r1, c0, c1), end exclusive, that hold every non-zero value of the wanted
+    channels, or None where there is none: outside them no wanted instance can be the most probable, and their
+    dilation is zero."""
+    out = []
+    for m in masks:
+        nonzero = np.zeros(m.shape[:2], bool)
+        for c in wanted:
+            nonzero |= m[..., c] > 0
+        rows, cols = np.nonzero(nonzero.any(1))[0], np.nonzero(nonzero.any(0))[0]
+        out.append((int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1) if rows.size else None)
+    return out
+
+
+def _surface_seeds(field: DescriptorField, masks: list[np.ndarray], wanted: list[int], boxes: list):
     """World points (n, 3) float32 of every depth pixel whose most probable mask channel is a wanted instance,
     back-projected through its view (the pixel's centre at its depth), and each one's ray (n, 3) float32: the
-    world displacement per metre of camera depth along the line of sight."""
-    lut = torch.zeros(masks[0].shape[2], dtype=torch.bool)
+    world displacement per metre of camera depth along the line of sight. `boxes`: `_instance_boxes`."""
+    lut = np.zeros(masks[0].shape[2], bool)
     lut[wanted] = True
     pts, rays = [], []
-    for view, m in zip(field.views, masks):
+    for view, m, box in zip(field.views, masks, boxes):
         field.check_stop()
-        label = torch.from_numpy(_most_probable(np.asarray(m)))
+        if box is None:
+            continue
         h, w = view.depth_m.shape
-        if tuple(label.shape) != (h, w):  # masks at another resolution: the cell nearest each pixel's centre
-            rr = np.rint(np.arange(h) * (label.shape[0] - 1) / max(h - 1, 1)).astype(np.int64)
-            cc = np.rint(np.arange(w) * (label.shape[1] - 1) / max(w - 1, 1)).astype(np.int64)
-            label = label[torch.from_numpy(rr)][:, torch.from_numpy(cc)]
-        depth = torch.from_numpy(np.ascontiguousarray(view.depth_m, dtype=np.float32))
-        rows, cols = torch.nonzero(lut[label] & (depth > 0), as_tuple=True)
-        z = depth[rows, cols].double()
+        m = np.asarray(m)
+        if m.shape[:2] == (h, w):  # the usual case: only the box can hold seeds
+            r0, r1, c0, c1 = box
+            label = _most_probable(m[r0:r1, c0:c1])
+        else:  # masks at another resolution: the cell nearest each pixel's centre
+            r0, c0 = 0, 0
+            rr = np.rint(np.arange(h) * (m.shape[0] - 1) / max(h - 1, 1)).astype(np.int64)
+            cc = np.rint(np.arange(w) * (m.shape[1] - 1) / max(w - 1, 1)).astype(np.int64)
+            label = _most_probable(m)[rr][:, cc]
+        depth = view.depth_m[r0:r0 + label.shape[0], c0:c0 + label.shape[1]]
+        rows, cols = np.nonzero(lut[label] & (depth > 0))
+        z = torch.from_numpy(depth[rows, cols].astype(np.float64))
+        rows, cols = torch.from_numpy(rows + r0).double(), torch.from_numpy(cols + c0).double()
         k = torch.as_tensor(view.intrinsics, dtype=torch.float64)
-        yn = (rows.double() - k[1, 2]) / k[1, 1]
-        xn = (cols.double() - k[0, 2] - k[0, 1] * yn) / k[0, 0]
+        yn = (rows - k[1, 2]) / k[1, 1]
+        xn = (cols - k[0, 2] - k[0, 1] * yn) / k[0, 0]
         c2w = torch.as_tensor(view.camera_to_world, dtype=torch.float64)
         ray = torch.stack([xn, yn, torch.ones_like(xn)], 1) @ c2w[:3, :3].T
         pts.append((ray * z[:, None] + c2w[:3, 3]).float())
         rays.append(ray.float())
+    if not pts:
+        return torch.zeros(0, 3, device=field.device), torch.zeros(0, 3, device=field.device)
     return torch.cat(pts).to(field.device), torch.cat(rays).to(field.device)
 
 
 def _dilated_mask_windows(field: DescriptorField, masks: list[np.ndarray], wanted: list[int], steps: list[float],
-                          prefix: str) -> list[str]:
+                          prefix: str, boxes: list) -> list[str]:
     """Register, per coarse level, the wanted channels of the masks max-filtered by a cell's image footprint, as
-    the box path's dilated layers, but as window layers: each view's window spans its wanted instances' non-zero
-    cells widened by the filter's radius, outside which the dilated masks are 0. Probabilities are ≥ 0, so
-    dilating only the window gives the box path's values in it. Returns the layer names, one per coarse level."""
+    the box path's dilated layers, but as window layers: each view's window is its box of wanted instances
+    (`_instance_boxes`) widened by the filter's radius, outside which the dilated masks are 0. Probabilities are
+    ≥ 0, so dilating only the window gives the box path's values in it. Returns the layer names, one per coarse
+    level."""
     names = [f"{prefix}{level}" for level in range(len(steps) - 1)]
     per_level = [([], []) for _ in names]
-    for view, m in zip(field.views, masks):
+    for view, m, box in zip(field.views, masks, boxes):
         field.check_stop()
         depth = view.depth_m[view.depth_m > 0]
         z_near = float(depth.min()) if depth.size else 0.1
         h, w = m.shape[:2]
-        nonzero = np.zeros((h, w), bool)
-        for c in wanted:
-            nonzero |= m[..., c] > 0
-        rows, cols = np.nonzero(nonzero.any(1))[0], np.nonzero(nonzero.any(0))[0]
         for level, (wins, origins) in enumerate(per_level):
-            if not rows.size:
+            if box is None:
                 wins.append(np.zeros((1, 1, len(wanted)), np.float32))
                 origins.append((0, 0))
                 continue
             radius = _footprint_radius(view, m, steps[level], z_near)
-            r0, r1 = max(rows[0] - radius, 0), min(rows[-1] + radius + 1, h)
-            c0, c1 = max(cols[0] - radius, 0), min(cols[-1] + radius + 1, w)
+            r0, r1 = max(box[0] - radius, 0), min(box[1] + radius, h)
+            c0, c1 = max(box[2] - radius, 0), min(box[3] + radius, w)
             kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
             wins.append(np.stack([cv2.dilate(np.ascontiguousarray(m[r0:r1, c0:c1, c]), kernel) for c in wanted], -1))
             origins.append((r0, c0))
@@ -511,9 +531,10 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     wanted_lut[wanted] = True
     grid = _BoxGrid(b, _refinement_steps(coarse_step_m, final_step_m), dev)
     last = grid.levels - 1
-    seeds, rays = _surface_seeds(field, masks, wanted)
+    boxes = _instance_boxes(masks, wanted)
+    seeds, rays = _surface_seeds(field, masks, wanted, boxes)
     stages.lap("back-projection")
-    dilated = _dilated_mask_windows(field, masks, wanted, grid.steps, "_masks_window_")
+    dilated = _dilated_mask_windows(field, masks, wanted, grid.steps, "_masks_window_", boxes)
     stages.lap("mask dilation")
 
     # First the cells holding the seeds; then, for seeds whose cell yields nothing (mostly where the fused distance
