@@ -166,3 +166,31 @@ def test_descriptor_benchmark_on_7scenes(seven_scenes, capsys):
     bench.print_results(results)
     out = capsys.readouterr().out
     assert "daisy vs classical" in out and "pose-verified" in out
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="with a GPU this would run the benchmark itself")
+def test_gpu_benchmark_says_plainly_there_is_no_gpu_and_succeeds(capsys):
+    from shared.cli import main
+
+    assert main(["bench", "gpu"]) == 0
+    out = capsys.readouterr().out
+    assert "gpu: skipped: no CUDA device" in out
+
+
+def test_keypoint_agreement_measures_distance_to_the_box_paths_accepted_points():
+    from shared.bench import keypoint_agreement
+    from shared.core.keypoints import KeypointResult
+
+    rng = np.random.default_rng(0)
+    acc = {1: rng.uniform(0, 0.1, (500, 3)).astype(np.float32), 2: rng.uniform(0, 0.1, (300, 3)).astype(np.float32)}
+    box = KeypointResult(np.concatenate([acc[1][:20], acc[2][:20]]), np.repeat([1, 2], 20), None, 0, {1: 500, 2: 300},
+                         acc)
+    off = acc[2][:10] + np.float32([0.002, 0, 0])  # 2 mm off the accepted points of instance 2
+    new = KeypointResult(np.concatenate([acc[1][100:110], off]), np.repeat([1, 2], 10), None, 0, {1: 10, 2: 10},
+                         {1: acc[1][100:110], 2: off})
+    a = keypoint_agreement(new, box)
+    assert a["same_instances"] and a["instances_new"] == [1, 2]
+    assert a["per_instance"][1]["max_mm"] == 0 and a["per_instance"][1]["accepted_exact"] == 1.0
+    r = a["per_instance"][2]
+    assert 0 < r["max_mm"] <= 2.0 + 1e-3 and r["accepted_exact"] == 0.0
+    assert a["max_mm"] == r["max_mm"] and a["within_1mm"] == pytest.approx((1.0 + r["within_1mm"]) / 2)

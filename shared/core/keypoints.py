@@ -14,11 +14,12 @@ wanted instance and samples them by farthest point sampling. Two paths here find
   around every surface, which the snap then collapses onto the surface.
 - `extract_keypoints` (the default) starts where the depth images already say the surfaces are: each depth pixel
   that a view labels as a wanted instance, back-projected, names the finest cell of the box path's grid that holds
-  it (and, where that cell yields nothing, the cells its ray crosses in the band). Only those cells are evaluated,
-  each with exactly the box path's tests: the coarse tests of its ancestors (a cell counts only where the box path
-  would have refined down to it), the final filter, the snap and the checks after it. So every point it accepts is
-  a point the box path accepts (the same float32 coordinates, the same evaluations), with ~1e5 evaluations instead
-  of ~2e6; the thinning and farthest point sampling then run on that subset.
+  it (and, where that cell yields nothing, the cells its ray crosses in the band on the side the cell's fused
+  distance points to). Only those cells are evaluated, each with exactly the box path's tests: the coarse tests of
+  its ancestors (a cell counts only where the box path would have refined down to it), the final filter, the snap
+  and the checks after it. So every point it accepts is a point the box path accepts (the same float32
+  coordinates, the same evaluations), with ~1e5 evaluations instead of ~2e6. The thinning keeps of each cell the
+  first of its points in the box path's order, and farthest point sampling runs on what remains.
 
 Features are evaluated only at the chosen keypoints.
 """
@@ -38,9 +39,10 @@ MASK_LAYER = "masks"
 # A cell is split when some camera sees a surface within dist_thresh + COARSE_MARGIN × cell size of its
 # centre. It must stay below μ / coarse step − 1 so that free space (nearest distance μ) is pruned.
 COARSE_MARGIN = 1.5
-# Stage names of the `profile` both paths fill (CPU seconds of this process, time.process_time).
-STAGES = ("back-projection", "mask dilation", "field evaluations", "filter and snap", "farthest point sampling",
-          "features")
+# Stage names of the `profile` both paths fill (CPU seconds of this process, time.process_time); "assembly" is
+# the masks' table when the field has none yet.
+STAGES = ("assembly", "back-projection", "mask dilation", "field evaluations", "filter and snap",
+          "farthest point sampling", "features")
 
 
 @dataclass
@@ -220,6 +222,7 @@ def extract_keypoints_box(field: DescriptorField, bounds, per_instance: int = 10
     """
     stages = _Stages(profile)
     b, wanted = _check_arguments(field, bounds, masks, instances)
+    stages.lap("assembly")  # the masks' table
     wanted_t = torch.tensor(wanted, dtype=torch.long)
 
     steps = _refinement_steps(coarse_step_m, final_step_m)
@@ -526,6 +529,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     """
     stages = _Stages(profile)
     b, wanted = _check_arguments(field, bounds, masks, instances)
+    stages.lap("assembly")  # the masks' table
     dev = field.device
     wanted_lut = torch.zeros(field.layer_channels(MASK_LAYER), dtype=torch.bool, device=dev)
     wanted_lut[wanted] = True
@@ -548,6 +552,7 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
              for _ in range(last)]
     keys, pts, inst, evaluated, seen, dist = _accept_cells(field, grid, tried, dilated, wanted_lut, dist_thresh_m,
                                                            prob_thresh, snap, stages, known)
+    stages.lap("filter and snap")
     lost = inside & ~torch.isin(seed_keys, keys)
     reach = int(np.ceil(dist_thresh_m / grid.steps[-1])) - 1
     if reach > 0 and bool(lost.any()):
