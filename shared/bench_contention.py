@@ -1,6 +1,7 @@
 """Fusion beside busy neighbours: the fusion service's time per frame set, alone and with busy loops on the
-same host, for each thread budget (`threads`: 0 = the libraries' defaults, one thread per core; 1 = the
-shipped default). `d3f bench contention`.
+same host, per variant (`CONTENTION_VARIANTS`: the thread budget, `threads`: 0 = the libraries' defaults, one
+thread per core, 1 = the shipped default; and the keypoint search, `keypoints`: the box path the service ran
+before, the surface path it runs now). `d3f bench contention`.
 
 The service is the real process (`d3f service fusion` with its deploy config, masks and colour from the bus)
 fed 4-camera 480×640 frame sets of the synthetic scene by this process; a set's time is fusion's own
@@ -22,6 +23,13 @@ from shared.bench import PIPELINE_RIG, _free_port, _PipelineProbe, _proc_sample,
 log = logging.getLogger("d3f.bench")
 
 BUSY_LOOP = "while True:\n    pass\n"
+# name → the fusion service's overrides; the first is how the service ran before, the last how it runs now.
+CONTENTION_VARIANTS = {
+    "box path, library threads": ["threads=0", "keypoints=box"],
+    "box path, 1 thread": ["threads=1", "keypoints=box"],
+    "surface path, library threads": ["threads=0", "keypoints=surface"],
+    "surface path, 1 thread": ["threads=1", "keypoints=surface"],
+}
 
 
 def _wait_ready(probe: _PipelineProbe, beats: list, timeout_s: float) -> bool:
@@ -55,9 +63,11 @@ def _fuse_sets(probe: _PipelineProbe, pid: int, count: int, timeout_s: float) ->
     return out
 
 
-def bench_contention(quick: bool = False, busy_loops: int = 2, budgets=(0, 1), timeout_s: float = 120.0) -> dict:
-    """Per thread budget: fusion seconds and CPU seconds per frame set (median), quiet and beside
-    `busy_loops` single-threaded busy loops (each a Python process spinning on one core)."""
+def bench_contention(quick: bool = False, busy_loops: int = 2, variants=None, timeout_s: float = 120.0) -> dict:
+    """Per variant: fusion seconds and CPU seconds per frame set (median), quiet and beside `busy_loops`
+    single-threaded busy loops (each a Python process spinning on one core)."""
+    import os
+
     from shared import keys
     from shared.core.synth import SynthScene
     from shared.messages import Heartbeat
@@ -69,14 +79,15 @@ def bench_contention(quick: bool = False, busy_loops: int = 2, budgets=(0, 1), t
     port = _free_port()
     probe = _PipelineProbe(port, views, segs)
     out = {"cameras": len(views), "image": list(views[0].color.shape[:2]), "instances": scene.num_instances,
-           "per_instance": 100, "busy_loops": busy_loops, "sets": sets, "logs": str(log_dir), "budgets": {}}
+           "per_instance": 100, "busy_loops": busy_loops, "sets": sets, "logs": str(log_dir),
+           "load_average_1min_at_start": os.getloadavg()[0], "variants": {}}
     try:
-        for budget in budgets:
+        for name in variants or CONTENTION_VARIANTS:
             beats: list = []
             sub = probe.bus.subscribe(keys.heartbeat(PIPELINE_RIG, "fusion"), lambda k, m: beats.append(m),
                                       expected=Heartbeat)
-            fusion = _start_service("fusion", port, [f"threads={budget}", "masks=bus", "features=color",
-                                                     "per_instance=100"], log_dir)
+            fusion = _start_service("fusion", port, CONTENTION_VARIANTS[name] + ["masks=bus", "features=color",
+                                                                               "per_instance=100"], log_dir)
             busy: list[subprocess.Popen] = []
             try:
                 if not _wait_ready(probe, beats, 60):
@@ -91,11 +102,11 @@ def bench_contention(quick: bool = False, busy_loops: int = 2, budgets=(0, 1), t
                     p.wait()
                 _stop({"fusion": fusion}, "fusion")
                 sub.undeclare()
-            out["budgets"][str(budget)] = {
+            out["variants"][name] = {
                 "quiet_s": statistics.median(t for t, _ in quiet), "quiet_cpu_s": statistics.median(c for _, c in quiet),
                 "busy_s": statistics.median(t for t, _ in loaded), "busy_cpu_s": statistics.median(c for _, c in loaded),
                 "busy_all_s": [round(t, 3) for t, _ in loaded]}
-            log.info("threads=%s: %s", budget, out["budgets"][str(budget)])
+            log.info("%s: %s", name, out["variants"][name])
     finally:
         probe.close()
     return out
@@ -105,11 +116,13 @@ def print_contention(r: dict) -> None:
     print(f"\nfusion service per frame set, {r['cameras']} cameras {r['image'][0]}×{r['image'][1]}, "
           f"{r['instances']} instances × {r['per_instance']} keypoints, masks and colour from the bus; median of "
           f"{r['sets']} sets, quiet and beside {r['busy_loops']} busy loops (logs {r['logs']})")
-    print(f"  {'threads':<22} {'quiet s':>8} {'CPU s':>7} {'busy s':>8} {'CPU s':>7}  busy sets")
-    for budget, b in r["budgets"].items():
-        name = f"{budget} (library defaults)" if budget == "0" else budget
-        print(f"  {name:<22} {b['quiet_s']:8.2f} {b['quiet_cpu_s']:7.2f} {b['busy_s']:8.2f} {b['busy_cpu_s']:7.2f}"
+    print(f"  load average at the start {r['load_average_1min_at_start']:.1f}")
+    print(f"  {'variant':<30} {'quiet s':>8} {'CPU s':>7} {'busy s':>8} {'CPU s':>7}  busy sets")
+    for name, b in r["variants"].items():
+        print(f"  {name:<30} {b['quiet_s']:8.2f} {b['quiet_cpu_s']:7.2f} {b['busy_s']:8.2f} {b['busy_cpu_s']:7.2f}"
               f"  {b['busy_all_s']}")
-    if "0" in r["budgets"] and "1" in r["budgets"]:
-        print(f"  beside busy loops, one thread is {r['budgets']['0']['busy_s'] / r['budgets']['1']['busy_s']:.1f}× "
-              f"faster than the library defaults")
+    names = list(r["variants"])
+    if len(names) > 1:
+        first, last = r["variants"][names[0]], r["variants"][names[-1]]
+        print(f"  {names[-1]} against {names[0]}: {first['quiet_s'] / last['quiet_s']:.1f}× faster quiet, "
+              f"{first['busy_s'] / last['busy_s']:.1f}× beside the busy loops")
