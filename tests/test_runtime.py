@@ -179,3 +179,21 @@ def test_the_deployment_table_counts_starting_as_not_ready():
             ("tracker", "pid 3", "degraded", "rgbd stale 3.0 s"), ("arm", "down (exit 1)", "-", "")]
     assert readiness(rows) == "ready 2/4 (not yet: fusion, arm)"
     assert readiness(rows[:1]) == "ready 1/1"
+
+
+def test_the_contention_benchmark_variants_are_valid_fusion_configs(capsys):
+    from shared.bench_contention import CONTENTION_VARIANTS, print_contention
+    from shared.config import load
+    from shared.pipeline.fusion import FusionServiceConfig
+
+    seen = set()
+    for name, sets in CONTENTION_VARIANTS.items():
+        cfg = load(FusionServiceConfig, "deploy/services/fusion.yaml", sets)
+        seen.add((cfg.threads, cfg.keypoints))
+    assert seen == {(0, "box"), (1, "box"), (0, "surface"), (1, "surface")}
+    row = {"quiet_s": 1.0, "quiet_cpu_s": 1.0, "busy_s": 8.0, "busy_cpu_s": 2.0, "busy_all_s": [8.0]}
+    fast = dict(row, quiet_s=0.25, busy_s=0.5)
+    print_contention({"cameras": 4, "image": [480, 640], "instances": 3, "per_instance": 100, "busy_loops": 2,
+                      "sets": 1, "logs": "x", "load_average_1min_at_start": 0.5,
+                      "variants": {"box path, library threads": row, "surface path, 1 thread": fast}})
+    assert "4.0× faster quiet, 16.0× beside the busy loops" in capsys.readouterr().out
