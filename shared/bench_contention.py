@@ -42,7 +42,8 @@ def _wait_ready(probe: _PipelineProbe, beats: list, timeout_s: float) -> bool:
 
 
 def _fuse_sets(probe: _PipelineProbe, pid: int, count: int, timeout_s: float) -> list[tuple[float, float]]:
-    """(fusion seconds, fusion-process CPU seconds) of `count` frame sets sent one at a time."""
+    """(fusion seconds, fusion-process CPU seconds) of `count` frame sets sent one at a time. A set not fused
+    within `timeout_s` counts as inf and ends the series (the service is still busy with it)."""
     out = []
     for _ in range(count):
         before = _proc_sample(pid)
@@ -56,11 +57,21 @@ def _fuse_sets(probe: _PipelineProbe, pid: int, count: int, timeout_s: float) ->
                 break
             time.sleep(0.02)
         else:
-            raise RuntimeError(f"fusion published no keypoints for a frame set within {timeout_s:.0f} s")
+            after = _proc_sample(pid)
+            out.append((float("inf"), after[0] - before[0] if before and after else float("nan")))
+            log.warning("no keypoints for a frame set within %.0f s", timeout_s)
+            break
         after = _proc_sample(pid)
         cpu = after[0] - before[0] if before and after else float("nan")
         out.append(((got["done_ns"] - got["start_ns"]) * 1e-9, cpu))
     return out
+
+
+NAN = float("nan")
+
+
+def _done(series: list[tuple[float, float]]) -> bool:
+    return all(t < float("inf") for t, _ in series)
 
 
 def bench_contention(quick: bool = False, busy_loops: int = 2, variants=None, timeout_s: float = 120.0) -> dict:
@@ -92,10 +103,12 @@ def bench_contention(quick: bool = False, busy_loops: int = 2, variants=None, ti
             try:
                 if not _wait_ready(probe, beats, 60):
                     raise RuntimeError(f"the fusion service did not become ready (log in {log_dir})")
-                _fuse_sets(probe, fusion.pid, 1, timeout_s)  # warm-up: first-call allocations
-                quiet = _fuse_sets(probe, fusion.pid, sets, timeout_s)
-                busy = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy_loops)]
-                loaded = _fuse_sets(probe, fusion.pid, sets, timeout_s)
+                # A series after a set that timed out would time the leftover set: not measured (nan).
+                warm = _fuse_sets(probe, fusion.pid, 1, timeout_s)  # warm-up: first-call allocations
+                quiet = _fuse_sets(probe, fusion.pid, sets, timeout_s) if _done(warm) else [(NAN, NAN)]
+                if _done(quiet):
+                    busy = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(busy_loops)]
+                loaded = _fuse_sets(probe, fusion.pid, sets, timeout_s) if _done(quiet) else [(NAN, NAN)]
             finally:
                 for p in busy:
                     p.kill()
@@ -105,7 +118,7 @@ def bench_contention(quick: bool = False, busy_loops: int = 2, variants=None, ti
             out["variants"][name] = {
                 "quiet_s": statistics.median(t for t, _ in quiet), "quiet_cpu_s": statistics.median(c for _, c in quiet),
                 "busy_s": statistics.median(t for t, _ in loaded), "busy_cpu_s": statistics.median(c for _, c in loaded),
-                "busy_all_s": [round(t, 3) for t, _ in loaded]}
+                "busy_all_s": [round(t, 3) for t, _ in loaded], "timeout_s": timeout_s}
             log.info("%s: %s", name, out["variants"][name])
     finally:
         probe.close()
@@ -118,11 +131,23 @@ def print_contention(r: dict) -> None:
           f"{r['sets']} sets, quiet and beside {r['busy_loops']} busy loops (logs {r['logs']})")
     print(f"  load average at the start {r['load_average_1min_at_start']:.1f}")
     print(f"  {'variant':<30} {'quiet s':>8} {'CPU s':>7} {'busy s':>8} {'CPU s':>7}  busy sets")
+
+    def secs(v: float, timeout: float) -> str:  # inf: timed out; nan: not measured (an earlier set timed out)
+        return f"{'–':>8}" if v != v else f"{v:8.2f}" if v != float("inf") else f"{'>' + format(timeout, '.0f'):>8}"
+
     for name, b in r["variants"].items():
-        print(f"  {name:<30} {b['quiet_s']:8.2f} {b['quiet_cpu_s']:7.2f} {b['busy_s']:8.2f} {b['busy_cpu_s']:7.2f}"
-              f"  {b['busy_all_s']}")
+        t = b.get("timeout_s", 0)
+        print(f"  {name:<30} {secs(b['quiet_s'], t)} {b['quiet_cpu_s']:7.2f} {secs(b['busy_s'], t)} "
+              f"{b['busy_cpu_s']:7.2f}  {b['busy_all_s']}")
     names = list(r["variants"])
     if len(names) > 1:
         first, last = r["variants"][names[0]], r["variants"][names[-1]]
-        print(f"  {names[-1]} against {names[0]}: {first['quiet_s'] / last['quiet_s']:.1f}× faster quiet, "
-              f"{first['busy_s'] / last['busy_s']:.1f}× beside the busy loops")
+
+        def ratio(key: str) -> str:
+            a, b = first[key], last[key]
+            if a == float("inf"):
+                return f"more than {first.get('timeout_s', 0) / b:.0f}× faster"
+            return f"{a / b:.1f}× faster" if a == a and b == b else "not measured"
+
+        print(f"  {names[-1]} against {names[0]}: {ratio('quiet_s')} quiet, {ratio('busy_s')} beside the "
+              f"busy loops")

@@ -196,4 +196,4 @@ def test_the_contention_benchmark_variants_are_valid_fusion_configs(capsys):
     print_contention({"cameras": 4, "image": [480, 640], "instances": 3, "per_instance": 100, "busy_loops": 2,
                       "sets": 1, "logs": "x", "load_average_1min_at_start": 0.5,
                       "variants": {"box path, library threads": row, "surface path, 1 thread": fast}})
-    assert "4.0× faster quiet, 16.0× beside the busy loops" in capsys.readouterr().out
+    assert "4.0× faster quiet, 16.0× faster beside the busy loops" in capsys.readouterr().out
