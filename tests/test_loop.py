@@ -625,15 +625,18 @@ def test_the_arm_reports_stale_sim_state_and_holds(services, tmp_path):
 # -- the demo deployment, end to end -------------------------------------------------------------------------
 @pytest.mark.slow
 def test_the_demo_deployment_completes_an_episode(tmp_path):
+    """`d3f up --episode` on deploy/sim.yaml, every process its own: the episode ends once the planner has
+    carried out one action through the arm and the sim (the loop's own limit, set to 1 here). Whether the
+    loop reaches its goal is the closed-loop episode of test_evaluation, on the same loop code."""
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
     logs = tmp_path / "logs"
     cmd = [sys.executable, "-m", "shared.cli", "up", "--config", "deploy/sim.yaml", "--episode",
            "--logs", str(logs), "--port", str(free_port()), "--timeout", "500",
-           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}"]
+           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}", "--set", "planner.max_actions=1"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)
     out = done.stdout + done.stderr
     assert done.returncode == 0, out[-4000:]
-    assert "episode rearrange (seed 11) ended" in out and "final IoU" in out
+    assert "episode rearrange (seed 11) ended: loop limit after 1 actions" in out and "final IoU" in out, out[-4000:]
     for name in ("router", "sim", "fusion", "tracker", "planner", "arm"):
         assert (logs / f"{name}.log").stat().st_size > 0
     final = [line for line in out.splitlines() if line.startswith("final IoU")][0]

@@ -128,7 +128,8 @@ def test_the_demo_deployment_completes_an_episode_across_two_hosts_over_tls(two_
     """deploy/sim.yaml split over the two hosts: the robot host runs the router (mutual TLS, access control),
     the sim, dispatcher, fusion, tracker, planner and arm; the GPU host runs the two extractor workers. Every
     service is a client of the router under its own identity; the episode runs to its end (the sim's final
-    EpisodeOutcome, as `d3f up --episode` reads it)."""
+    EpisodeOutcome, as `d3f up --episode` reads it), here once the planner has carried out one action (its
+    limit, set to 1: every message of an action has crossed the secured router by then)."""
     from shared.deployment import Supervisor, load_deployment
 
     h = two_hosts
@@ -151,6 +152,8 @@ def test_the_demo_deployment_completes_an_episode_across_two_hosts_over_tls(two_
                    f"bus.tls_dir={certs}"]
         if spec.service == "arm":
             secured.append(f"operator_socket={tmp_path / 'arm.sock'}")
+        if spec.service == "planner":
+            secured.append("max_actions=1")
         argv = p.argv + [x for item in secured for x in ("--set", item)]
         p.argv = ["ip", "netns", "exec", h["gpu"] if gpu_side else h["robot"], *argv]
         p.env = dict(p.env, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
@@ -176,6 +179,7 @@ def test_the_demo_deployment_completes_an_episode_across_two_hosts_over_tls(two_
         assert router.last("final"), (router.lines[-1:], logs_tail())
         iou = router.last("iou")
         assert 0.0 <= iou <= 1.0
+        assert router.last("loop") == "limit" and router.last("actions") == 1, router.lines[-1:]
         print(f"episode {router.last('task')} ended across two hosts: loop {router.last('loop')} after "
               f"{router.last('actions')} actions, IoU {router.last('iou_start'):.3f} → {iou:.3f} "
               f"in {time.monotonic() - t0:.0f} s")
