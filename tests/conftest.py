@@ -26,6 +26,30 @@ def wait_for(pred, timeout_s: float = 5.0, poll_s: float = 0.01) -> bool:
     return bool(pred())
 
 
+def wait_subscribed(session, *key_exprs: str, timeout_s: float = 15.0) -> bool:
+    """Wait until `session` knows, for every key, a subscriber in another session: from then on a put of this
+    session on that key is delivered there. Zenoh's matching status of a publisher, not a pause."""
+    import zenoh
+
+    pubs = [session.declare_publisher(k, allowed_destination=zenoh.Locality.REMOTE) for k in key_exprs]
+    try:
+        return wait_for(lambda: all(p.matching_status.matching for p in pubs), timeout_s)
+    finally:
+        for p in pubs:
+            p.undeclare()
+
+
+def wait_queryable(session, key_expr: str, timeout_s: float = 15.0) -> bool:
+    """Wait until `session` knows a queryable on `key_expr` in another session (a querier's matching status)."""
+    import zenoh
+
+    querier = session.declare_querier(key_expr, allowed_destination=zenoh.Locality.REMOTE)
+    try:
+        return wait_for(lambda: querier.matching_status.matching, timeout_s)
+    finally:
+        querier.undeclare()
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

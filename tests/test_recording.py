@@ -25,7 +25,7 @@ from shared.recording.mcapio import (RecordingError, RecordingWriter, WriterConf
 from shared.recording.recorder import Recorder
 from shared.recording.replay import count, inspect, remap_key, replay, select
 from shared.recording.timerange import TimeRangeError, format_instant, parse_time_range
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, wait_for, wait_queryable, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "rec"
@@ -77,7 +77,9 @@ def test_record_publisher_then_query_ranges_and_latest(tmp_path, hub):
     pub = Bus(peer, RIG, "pub")
     client = Bus(peer, RIG, "client")
     try:
-        time.sleep(1.0)  # subscriptions and the queryable reach the peers
+        # The recorder's subscription reaches the publisher, its queryable the client.
+        assert wait_subscribed(pub.session, keys.heartbeat(RIG, "a"), keys.rgbd(RIG, "0"))
+        assert wait_queryable(client.session, keys.everything(RIG))
         published = {"a": 0, "b": 0}
         frame = RgbdFrame(rig=RIG, camera_id="0", color=np.full((24, 32, 3), 7, np.uint8),
                           depth=np.ones((24, 32), np.float32), intrinsics=np.array([[30.0, 0, 16], [0, 30, 12], [0, 0, 1]]),
@@ -288,7 +290,7 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # two fusions side by side on a shared machine: oversubscribed threads crawl
     writer = RecordingWriter(tmp_path / "live.mcap", WriterConfig(flush_period_s=0.2, fsync=False))
-    rec = Recorder(hub_bus.session, [keys.everything(RIG)], writer)
+    rec = None
     outputs = {RIG: [], "again": []}
     for rig in outputs:
         hub_bus.subscribe(keys.keypoints(rig), lambda k, m, rig=rig: outputs[rig].append(m), expected=KeypointSet)
@@ -299,7 +301,12 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         t.start()
     pub = Bus(peer, RIG, "camera")
     try:
-        time.sleep(1.5)
+        # The live fusion's subscriptions reach the camera's session (nothing else subscribes to its frames
+        # yet); then the recorder's, seen on a key only the recorder takes. The fusion's session hears of the
+        # recorder from the hub as the camera's does, long before its first keypoints.
+        assert wait_subscribed(pub.session, keys.rgbd(RIG, views[0].camera_id), keys.masks(RIG, views[0].camera_id))
+        rec = Recorder(hub_bus.session, [keys.everything(RIG)], writer)
+        assert wait_subscribed(pub.session, keys.heartbeat(RIG, "nobody-else"))
         rng = np.random.default_rng(0)
         # Three frame sets a second apart in capture time (sets are told apart by capture time), each sent once
         # the previous one is fused (no set skipped).
@@ -313,7 +320,8 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         rec.close()
         inputs = [keys.all_rgbd(RIG), keys.all_masks(RIG)]
         player = Bus(peer, "again", "replay")
-        time.sleep(1.0)
+        assert wait_subscribed(player.session, keys.rgbd("again", views[0].camera_id),
+                               keys.masks("again", views[0].camera_id))
 
         def next_set(n, frame):  # step mode: the next set once the previous one came out
             return wait_for(lambda: len(outputs["again"]) == n - 1, 60, 0.05)
@@ -381,7 +389,7 @@ def test_recorder_service_reports_a_full_quota_and_keeps_answering(tmp_path, hub
     th = threading.Thread(target=lambda: done.append(run(cfg, stop)), daemon=True)
     th.start()
     try:
-        time.sleep(1.5)
+        assert wait_subscribed(hub_bus.session, keys.heartbeat(RIG, "a")), "the recorder did not subscribe"
         for i in range(400):
             hub_bus.publish(keys.heartbeat(RIG, "a"), beat(i))
             time.sleep(0.002)

@@ -16,7 +16,7 @@ from shared.bus import Bus
 from shared.config import BusConfig, load
 from shared.core.synth import SynthScene
 from shared.messages import ErrorReport, KeypointSet, RgbdFrame
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_for, wait_subscribed
 
 RIG = "svc"
 
@@ -90,7 +90,7 @@ def test_camera_to_fusion_keypoints_over_zenoh(tmp_path):
     fusion_cfg = FusionServiceConfig(rig=RIG, per_instance=30, max_sets=1, bus=peer)
     fusion = threading.Thread(target=run_fusion, args=(fusion_cfg, stop), daemon=True)
     fusion.start()
-    time.sleep(1.0)  # let the fusion subscriptions propagate
+    assert wait_subscribed(hub.session, keys.rgbd(RIG, "0"), keys.masks(RIG, "0")), "fusion did not subscribe"
     # A malformed frame first: reported on the errors key, and the service keeps going.
     hub.session.put(keys.rgbd(RIG, "0"), b"D3FM\x05\x00\x00\x00junk!")
     cam_cfg = CameraServiceConfig(rig=RIG, backend={"type": "dataset", "path": str(tmp_path / "scene"),
@@ -107,7 +107,8 @@ def test_camera_to_fusion_keypoints_over_zenoh(tmp_path):
         assert np.bincount(kp.instance).tolist() == [0, 30, 30, 30]
         assert np.abs(scene.sdf(kp.points)).max() < 3e-3
         assert kp.feats.shape == (90, 3)
-        assert any("malformed" in e.message and e.source == "fusion" for e in errors)
+        # The report travels on the errors key, not in order with the keypoints: waited for.
+        assert wait_for(lambda: any("malformed" in e.message and e.source == "fusion" for e in errors), 5), errors
     finally:
         stop.set()
         fusion.join(10)

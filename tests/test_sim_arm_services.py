@@ -169,7 +169,7 @@ def test_a_joint_jump_after_a_pause_is_executed_within_the_velocity_limits(deplo
     time.sleep(0.3)
     ratio = _peak_velocity_ratio(dep.hardware_since(t0))
     assert 0.5 < ratio <= 1.05, ratio  # it moved fast, but never beyond the limit
-    assert dep.states[-1].commands_executed == 1
+    assert wait_for(lambda: dep.states[-1].commands_executed == 1, 5), dep.states[-1]
 
 
 def _forged_state(q, seq) -> ArmState:
@@ -198,11 +198,16 @@ def test_forged_hardware_state_latches_the_estop_and_is_never_held(deployment):
     forger.start()
     dep.send(kind="stop")  # a hold while the forged state is the newest one
     try:
-        assert wait_for(lambda: dep.states and dep.states[-1].mode == "fault", 10), [s.mode for s in dep.states[-3:]]
-        s = dep.states[-1]
+        def faulted():
+            return next((s for s in reversed(list(dep.states)) if s.mode == "fault"), None)
+
+        assert wait_for(faulted, 10), [s.mode for s in dep.states[-3:]]
+        s = faulted()
         assert s.estop and not s.trusted
+        # The error report and the safety event travel on keys of their own: each is waited for.
         assert wait_for(lambda: any("not trusted" in m for m in dep.messages()), 5), dep.messages()
-        assert any(e.event == "estop_engaged" and e.source == "state monitor" for e in dep.events)
+        assert wait_for(lambda: any(e.event == "estop_engaged" and e.source == "state monitor" for e in dep.events),
+                        5), [(e.event, e.source) for e in dep.events]
         time.sleep(1.0)
     finally:
         stop_forging.set()
@@ -289,8 +294,9 @@ def test_only_the_operator_on_the_robot_host_clears_the_estop(deployment):
     assert operator_request(sock, "status")["estop"] is True
     assert cli_main(["arm", "clear-estop", "--socket", sock]) == 0
     assert wait_for(lambda: not dep.states[-1].estop, 5)
+    assert wait_for(lambda: any(e.event == "estop_cleared" for e in dep.events), 5), [e.event for e in dep.events]
     cleared = [e for e in dep.events if e.event == "estop_cleared"]
-    assert cleared and cleared[-1].source.startswith("operator (uid")
+    assert cleared[-1].source.startswith("operator (uid")
     time.sleep(0.5)
     assert np.abs(dep.real_q() - q0).max() < 2e-3  # clearing moved nothing, and no old command resumed
     assert dep.states[-1].commands_executed == 0
@@ -344,7 +350,8 @@ def test_stale_future_and_flooded_commands_are_dropped_never_replayed(deployment
     assert last.commands_executed < 60 and last.commands_dropped + last.commands_executed >= 6000 - 8
     moving_after = [m for m in dep.hardware_since(flood_end + 2.0) if np.abs(m.joint_velocities).max() > 0.02]
     assert not moving_after
-    assert any("dropped" in m and "queue full" in m for m in dep.messages())
+    # Drop reports go out at most once a second, on the errors key: waited for, not read at once.
+    assert wait_for(lambda: any("dropped" in m and "queue full" in m for m in dep.messages()), 5), dep.messages()
 
 
 def test_a_forged_sample_between_two_reads_is_still_caught():

@@ -104,7 +104,7 @@ def test_live_viewer_service_logs_bus_traffic(tmp_path):
     from shared.viewer import ViewerConfig
     from shared.bus import Bus
     from shared.config import BusConfig
-    from tests.conftest import free_port, wait_for
+    from tests.conftest import free_port, wait_for, wait_subscribed
 
     port = free_port()
     hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "hub")
@@ -117,17 +117,18 @@ def test_live_viewer_service_logs_bus_traffic(tmp_path):
     errors = []
     hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m), expected=ErrorReport)
     try:
-        time.sleep(1.5)
-        hub.session.put(keys.rgbd(RIG, "0"), b"D3FM junk")
+        assert wait_subscribed(hub.session, keys.rgbd(RIG, "0"), keys.keypoints(RIG)), "the viewer did not subscribe"
         sent = 0
         for key, msg in messages(time.time_ns(), sets=2):
             if isinstance(msg, (RgbdFrame, KeypointSet)):
                 hub.publish(key, msg)
                 sent += 1
                 time.sleep(0.05)
-        assert wait_for(lambda: any("malformed" in e.message for e in errors), 5)
+        # Junk last: the viewer takes the samples of this one link in the order they were sent, on one thread,
+        # so its report on the junk comes after it showed every message before it.
+        hub.session.put(keys.rgbd(RIG, "0"), b"D3FM junk")
+        assert wait_for(lambda: any("malformed" in e.message for e in errors), 10), errors
     finally:
-        time.sleep(1.0)
         stop.set()
         th.join(10)
         hub.close()
