@@ -39,6 +39,19 @@ def wait_subscribed(session, *key_exprs: str, timeout_s: float = 15.0) -> bool:
             p.undeclare()
 
 
+def wait_meshed(session, hub_session, timeout_s: float = 15.0) -> bool:
+    """Wait until a peer `session` that connected to `hub_session` has its own link to the hub and to every
+    other peer the hub has (gossip builds these links). Before that, a subscription it heard of through the
+    hub may have no link to deliver on yet."""
+    me = str(session.info.zid())
+
+    def meshed() -> bool:
+        want = {str(z) for z in hub_session.info.peers_zid()} - {me} | {str(hub_session.info.zid())}
+        return want <= {str(z) for z in session.info.peers_zid()}
+
+    return wait_for(meshed, timeout_s)
+
+
 def wait_queryable(session, key_expr: str, timeout_s: float = 15.0) -> bool:
     """Wait until `session` knows a queryable on `key_expr` in another session (a querier's matching status)."""
     import zenoh

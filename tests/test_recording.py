@@ -25,7 +25,7 @@ from shared.recording.mcapio import (RecordingError, RecordingWriter, WriterConf
 from shared.recording.recorder import Recorder
 from shared.recording.replay import count, inspect, remap_key, replay, select
 from shared.recording.timerange import TimeRangeError, format_instant, parse_time_range
-from tests.conftest import free_port, wait_for, wait_queryable, wait_subscribed
+from tests.conftest import free_port, wait_for, wait_meshed, wait_queryable, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "rec"
@@ -301,9 +301,10 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         t.start()
     pub = Bus(peer, RIG, "camera")
     try:
-        # The live fusion's subscriptions reach the camera's session (nothing else subscribes to its frames
-        # yet); then the recorder's, seen on a key only the recorder takes. The fusion's session hears of the
-        # recorder from the hub as the camera's does, long before its first keypoints.
+        # The camera's session has its links to the fusions and the live fusion's subscriptions (nothing else
+        # subscribes to its frames yet); then the recorder's, seen on a key only the recorder takes. The
+        # fusion's session hears of the recorder from the hub as the camera's does, long before its keypoints.
+        assert wait_meshed(pub.session, hub_bus.session)
         assert wait_subscribed(pub.session, keys.rgbd(RIG, views[0].camera_id), keys.masks(RIG, views[0].camera_id))
         rec = Recorder(hub_bus.session, [keys.everything(RIG)], writer)
         assert wait_subscribed(pub.session, keys.heartbeat(RIG, "nobody-else"))
@@ -320,6 +321,7 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         rec.close()
         inputs = [keys.all_rgbd(RIG), keys.all_masks(RIG)]
         player = Bus(peer, "again", "replay")
+        assert wait_meshed(player.session, hub_bus.session)
         assert wait_subscribed(player.session, keys.rgbd("again", views[0].camera_id),
                                keys.masks("again", views[0].camera_id))
 
