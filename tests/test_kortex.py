@@ -1,6 +1,8 @@
 """The Kortex backend against a strict Kortex test double (tests/fake_kortex: the real module paths and
 signatures, messages that reject unknown fields, a simulated Gen3 firmware). Assertions are on the calls the
-fake recorded and on what its joints did, not on how fast the test ran."""
+fake recorded and on what its joints did, not on how fast the test ran: times are the fake's clock, which the
+backend under test shares (tests/fake_kortex/fake_gen3.py: FakeClock, blind to the stalls of a loaded
+machine), never the wall."""
 
 import importlib
 import json
@@ -20,6 +22,7 @@ from shared.robot.controller import ArmController
 from shared.robot.kinematics import Gen3Kinematics
 from shared.robot.safety import SafetyError, SafetyLimits
 from shared.robot.trajectory import joint_move
+from tests.conftest import wait_for
 
 FAKE_DIR = Path(__file__).parent / "fake_kortex"
 PASSWORD = "pw-that-must-never-show-up"
@@ -68,6 +71,7 @@ class Rig:
         from shared.drivers.kortex import KortexArm
 
         kw.setdefault("limits", SafetyLimits())
+        kw.setdefault("clock", gen3.clock)
         b = KortexArm(ip=gen3.ip, **kw)
         self.backends.append(b)
         return b
@@ -79,6 +83,16 @@ def rig(fake, creds):
     yield r
     for b in r.backends:
         b.close()
+
+
+# The controller's own watchdog (a stalled control loop) is the subject of the simulator's tests (test_sim) and
+# of the deadman test below; elsewhere here it is long enough that a loaded machine's slow first tick (the
+# upload of a long pre-computed trajectory) does not end a motion before what the test is about.
+WATCHDOG_S = 1.0
+
+
+def _controller(b, kin, **limits):
+    return ArmController(b, kin, SafetyLimits(**{"watchdog_timeout_s": WATCHDOG_S, **limits}))
 
 
 def _off(gen3, q_rad) -> float:
@@ -99,7 +113,7 @@ def _assert_stopped_after(gen3, t0):
     assert "Stop" in after and "SendJointSpeedsCommand" in after, after
     zero = [c for c in gen3.calls[last_motion + 1:] if c.method == "SendJointSpeedsCommand"]
     assert all(not any(c.detail) for c in zero)
-    time.sleep(0.05)
+    gen3.clock.sleep(0.05)
     assert not gen3.moving
 
 
@@ -191,14 +205,14 @@ def test_startup_sets_single_level_servoing_checks_the_arm_and_logs_the_firmware
 def test_cyclic_feedback_runs_at_100_hz_or_more_and_reports_its_age(rig):
     gen3 = rig.arm()
     b = rig.backend(gen3, feedback_rate_hz=200)
-    time.sleep(0.5)
+    gen3.clock.sleep(0.5)
     t = np.array([c.t for c in gen3.calls_of("RefreshFeedback")])
     assert len(t) > 20 and np.median(np.diff(t)) <= 0.01
     s = b.read()
     assert s.age_s < 0.05 and s.arm_fault == "" and s.fault == ""
     assert np.allclose(s.q_rad[1], np.radians(20.0)) and np.allclose(s.q_rad[3], np.radians(-120.0))
     gen3.freeze_feedback()
-    time.sleep(0.3)
+    gen3.clock.sleep(0.3)
     assert b.read().age_s > b.stale_after_s
 
 
@@ -207,11 +221,11 @@ def test_cyclic_feedback_runs_at_100_hz_or_more_and_reports_its_age(rig):
 def test_every_trajectory_ends_with_the_arm_stopped(rig, kin, execution):
     gen3 = rig.arm()
     b = rig.backend(gen3, execution=execution)
-    ctl = ArmController(b, kin)
+    ctl = _controller(b, kin)
     q0 = b.read().q_rad
     goals = [q0 + np.array([0.15, 0.05, 0, -0.05, 0, 0.05, 0.1]), q0]
     for goal in goals:
-        t0 = time.monotonic()
+        t0 = gen3.clock()
         rep = ctl.move_joints(goal, speed_scale=0.6)
         assert rep.completed, rep.reason
         _assert_stopped_after(gen3, t0)
@@ -223,7 +237,7 @@ def test_every_trajectory_ends_with_the_arm_stopped(rig, kin, execution):
         ticks[0] += 1
         return "stop commanded" if ticks[0] == 35 else None
 
-    t0 = time.monotonic()
+    t0 = gen3.clock()
     rep = ctl.move_joints(goals[0], speed_scale=0.6, interrupt=stop_midway)
     assert not rep.completed and rep.reason == "stop commanded"
     _assert_stopped_after(gen3, t0)
@@ -235,7 +249,7 @@ def test_every_trajectory_ends_with_the_arm_stopped(rig, kin, execution):
 def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
     gen3 = rig.arm()
     b = rig.backend(gen3, execution=execution)
-    ctl = ArmController(b, kin)
+    ctl = _controller(b, kin)
     q0 = b.read().q_rad
     goal = q0 + np.array([0.3, 0, 0, 0, 0, 0, 0])
     ticks = [0]
@@ -245,7 +259,7 @@ def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
         if ticks[0] == 20:
             raise RuntimeError("publishing the state failed")
 
-    t0 = time.monotonic()
+    t0 = gen3.clock()
     with pytest.raises(RuntimeError, match="publishing"):
         ctl.move_joints(goal, speed_scale=0.6, on_tick=explode)
     _assert_stopped_after(gen3, t0)
@@ -261,7 +275,7 @@ def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
             if ticks[0] == 10:
                 gen3.fail("SendJointSpeedsCommand", KServerException(3, 1, "injected"))
 
-        t0 = time.monotonic()
+        t0 = gen3.clock()
         with pytest.raises(KServerException):
             ctl.move_joints(q0, speed_scale=0.6, on_tick=fail_next)
         _assert_stopped_after(gen3, t0)
@@ -271,7 +285,7 @@ def test_a_stalled_control_thread_is_caught_by_the_deadman_within_100_ms(rig, ki
     gen3 = rig.arm()
     b = rig.backend(gen3, execution="speeds", deadman_s=0.1)
     # The controller's own watchdog is longer, so that the deadman is what catches the stall.
-    ctl = ArmController(b, kin, SafetyLimits(watchdog_timeout_s=1.0))
+    ctl = _controller(b, kin, watchdog_timeout_s=1.0)
     q0 = b.read().q_rad
     ticks = [0]
     stall = {}
@@ -279,8 +293,8 @@ def test_a_stalled_control_thread_is_caught_by_the_deadman_within_100_ms(rig, ki
     def stall_at_15(state):
         ticks[0] += 1
         if ticks[0] == 15:
-            stall["t"] = time.monotonic()
-            time.sleep(0.4)  # the control thread stops, with a speed command running on the arm
+            stall["t"] = gen3.clock()
+            gen3.clock.sleep(0.4)  # the control thread stops, with a speed command running on the arm
 
     rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.4, speed_scale=0.8, on_tick=stall_at_15)
     assert not rep.completed and "deadman" in rep.reason
@@ -289,7 +303,7 @@ def test_a_stalled_control_thread_is_caught_by_the_deadman_within_100_ms(rig, ki
     last = fresh[-1]
     stop = next(c for c in gen3.calls_of("Stop") if c.t > last.t)
     # Joint speeds persist on the arm until Stop: the deadman stopped it 0.1 s after the last fresh command
-    # (with 20 ms for thread scheduling on a loaded machine), while the control thread was still stalled.
+    # (with 20 ms for its wake-ups and thread switches), while the control thread was still stalled.
     assert stop.t - last.t <= 0.1 + 0.02, stop.t - last.t
     assert stop.t < t_stall + 0.4
     # The stalled thread woke up to a tripped deadman: no speed command moved the arm again.
@@ -304,7 +318,7 @@ def test_a_plan_crossing_pi_on_joint_1_executes_without_a_full_turn(rig, kin):
         q_deg[0] = start
         gen3 = rig.arm(q_deg=q_deg)
         b = rig.backend(gen3, execution=execution)
-        ctl = ArmController(b, kin)
+        ctl = _controller(b, kin)
         q0 = b.read().q_rad
         goal = q0 + np.eye(7)[0] * delta_rad
         n0 = len(gen3.history)
@@ -324,7 +338,7 @@ def test_a_trajectory_longer_than_the_arm_plays_is_refused_before_anything_is_se
 
     gen3 = rig.arm()
     b = rig.backend(gen3)
-    ctl = ArmController(b, kin, SafetyLimits(max_motion_duration_s=60))
+    ctl = _controller(b, kin, max_motion_duration_s=60)
     q0 = b.read().q_rad
     with pytest.raises(TrajectoryRejected, match="30 s"):
         ctl.move_joints(q0 + np.eye(7)[0] * 0.5, speed_scale=0.02)  # ~34 s
@@ -346,7 +360,7 @@ def test_the_arms_own_rejection_is_reported_with_its_error_report(rig):
 def test_stale_feedback_stops_the_motion(rig, kin):
     gen3 = rig.arm()
     b = rig.backend(gen3)
-    ctl = ArmController(b, kin, SafetyLimits(state_timeout_s=0.1))
+    ctl = _controller(b, kin, state_timeout_s=0.1)
     q0 = b.read().q_rad
     ticks = [0]
 
@@ -355,7 +369,7 @@ def test_stale_feedback_stops_the_motion(rig, kin):
         if ticks[0] == 10:
             gen3.freeze_feedback()
 
-    t0 = time.monotonic()
+    t0 = gen3.clock()
     rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.4, speed_scale=0.5, on_tick=freeze_at_10)
     assert not rep.completed and "no new arm state" in rep.reason
     _assert_stopped_after(gen3, t0)
@@ -366,7 +380,7 @@ def test_the_wrong_servoing_mode_is_refused_by_the_arm_and_leaves_it_stopped(rig
 
     gen3 = rig.arm()
     b = rig.backend(gen3)
-    ctl = ArmController(b, kin)
+    ctl = _controller(b, kin)
     gen3.servoing_mode = 3  # someone switched the arm to low-level servoing
     q0 = b.read().q_rad
     with pytest.raises(KServerException, match="WRONG_SERVOING_MODE"):
@@ -379,16 +393,13 @@ def test_the_feedback_link_reconnects_with_backoff(rig):
     b = rig.backend(gen3, reconnect_min_s=0.05, reconnect_max_s=0.4, reconnect_timeout_ms=100)
     frames = b.feedback_frames
     gen3.link_down("udp")
-    time.sleep(2.5)
+    gen3.clock.sleep(2.5)
     attempts = [c.t for c in gen3.calls_of("CreateSession") if c.channel == "udp"][1:]
     assert len(attempts) >= 3
     gaps = np.diff(attempts)
     assert gaps[-1] > gaps[0]  # backing off
     gen3.link_up("udp")
-    deadline = time.monotonic() + 3
-    while b.feedback_frames <= frames + 5 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert b.feedback_frames > frames + 5 and gen3.sessions_created["udp"] >= 2
+    assert wait_for(lambda: b.feedback_frames > frames + 5, 10) and gen3.sessions_created["udp"] >= 2
     assert b.read().age_s < 0.1
 
 
@@ -399,9 +410,9 @@ def test_close_is_bounded_even_when_stop_fails(rig):
     b = rig.backend(gen3, close_timeout_s=3.0)
     gen3.fail("Stop", KServerException(3, 1, "stop refused"), times=None)
     gen3.delay("CloseSession", 30.0)
-    t0 = time.monotonic()
+    t0 = gen3.clock()
     b.close()
-    assert time.monotonic() - t0 < 3.5
+    assert gen3.clock() - t0 < 3.5
     assert "Stop" in [c.method for c in gen3.calls if c.t >= t0]
     assert gen3.open_transports == 0  # both transports closed although the sessions never answered
 
@@ -419,15 +430,14 @@ def test_gripper_opening_is_unknown_without_a_gripper(rig):
     assert abs(g.read().gripper_opening_m - 0.085) < 1e-9
     g.send_gripper(0.0425)
     assert abs(with_gripper.gripper_closed - 0.5) < 1e-9
-    time.sleep(0.05)
-    assert abs(g.read().gripper_opening_m - 0.0425) < 1e-6
+    assert wait_for(lambda: abs(g.read().gripper_opening_m - 0.0425) < 1e-6, 5), g.read().gripper_opening_m
 
 
 def test_the_password_is_never_logged_or_kept(rig, caplog, monkeypatch):
     caplog.set_level(logging.DEBUG)
     gen3 = rig.arm()
     b = rig.backend(gen3)
-    ArmController(b, Gen3Kinematics()).move_joints(b.read().q_rad + np.eye(7)[0] * 0.05)
+    _controller(b, Gen3Kinematics()).move_joints(b.read().q_rad + np.eye(7)[0] * 0.05)
     b.close()
     from shared.drivers.kortex import KortexArm, KortexError
 
@@ -459,8 +469,9 @@ def _service(rig, tmp_path, **backend):
     from shared.pipeline.arm import ArmService, ArmServiceConfig
 
     gen3 = rig.arm()
-    cfg = ArmServiceConfig(rig="kx", backend={"type": "kortex", "ip": gen3.ip, **backend},
-                           operator_socket=str(tmp_path / "op" / "arm.sock"), speed_scale=1.0)
+    cfg = ArmServiceConfig(rig="kx", backend={"type": "kortex", "ip": gen3.ip, "clock": gen3.clock, **backend},
+                           operator_socket=str(tmp_path / "op" / "arm.sock"), speed_scale=1.0,
+                           limits={"watchdog_timeout_s": WATCHDOG_S})
     svc = ArmService(cfg, FakeBus())
     rig.backends.append(svc.backend)
     return svc, gen3
@@ -482,10 +493,7 @@ def test_the_estop_reaches_apply_emergency_stop_within_one_callback(rig, tmp_pat
                           joint_positions=q0 + np.eye(7)[0] * 0.6)
         worker = threading.Thread(target=svc.handle, args=(move,))
         worker.start()
-        deadline = time.monotonic() + 3
-        while not gen3.moving and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert gen3.moving
+        assert wait_for(lambda: gen3.moving, 10, poll_s=0.002)
         before = len(gen3.calls_of("ApplyEmergencyStop"))
         svc._on_command(svc.command_key, _estop_command())  # the bus callback, in this thread
         # Already there when the callback returns: not queued for the control thread.
@@ -510,7 +518,7 @@ def test_a_fault_reported_by_the_arm_latches_the_estop_and_goes_to_the_errors_ke
             svc.step()
         assert not svc.ctl.estop.engaged
         gen3.press_hardware_estop()
-        time.sleep(0.05)
+        gen3.clock.sleep(0.05)
         for _ in range(3):
             svc.step()
         assert svc.ctl.estop.engaged and svc.ctl.estop.source == "arm"
@@ -529,7 +537,7 @@ def test_a_fault_reported_by_the_arm_latches_the_estop_and_goes_to_the_errors_ke
         # An actuator fault while engaged by someone else is reported too.
         svc._on_command(svc.command_key, _estop_command())
         gen3.inject_fault(actuator=2, bits=0x4)
-        time.sleep(0.05)
+        gen3.clock.sleep(0.05)
         svc.step()
         assert any("actuator 3 faults 0x4" in m for m in svc.bus.errors)
     finally:
@@ -648,7 +656,7 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
 
     gen3 = rig.arm()
     b = rig.backend(gen3, setup_timeout_ms=300, reconnect_min_s=0.2, reconnect_max_s=1.0)
-    ctl = ArmController(b, kin)
+    ctl = _controller(b, kin)
     q0 = b.read().q_rad
     gen3.link_down("tcp")
     with pytest.raises(Exception):
@@ -657,11 +665,12 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
         ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
     assert not gen3.moving
     gen3.link_up("tcp")
-    time.sleep(1.1)  # past the back-off
+    gen3.clock.sleep(1.1)  # past the back-off
+    t0 = gen3.clock()
     rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
     assert rep.completed, rep.reason
     assert gen3.sessions_created["tcp"] == 2 and gen3.servoing_mode == 2
-    _assert_stopped_after(gen3, time.monotonic() - 1.0)
+    _assert_stopped_after(gen3, t0)
 
 
 def test_stale_feedback_is_reported_on_the_errors_key(rig, tmp_path):
@@ -670,7 +679,7 @@ def test_stale_feedback_is_reported_on_the_errors_key(rig, tmp_path):
         svc.step()
         assert not any("feedback is" in m for m in svc.bus.errors)
         gen3.freeze_feedback()
-        time.sleep(0.2)
+        gen3.clock.sleep(0.2)
         svc.step()
         assert any("arm feedback is" in m and "ms old" in m for m in svc.bus.errors), svc.bus.errors
     finally:

@@ -52,7 +52,9 @@ class ArmController:
         self.safety = SafetyMonitor(kin, limits)
         self.limits = self.safety.limits
         self.estop = EStop()
-        self.clock = clock or time.monotonic
+        # One clock for the controller's deadlines and the backend's readings (their t_s and age_s): the
+        # backend's own, where it has one (the Kortex backend's `clock`), else the monotonic clock.
+        self.clock = clock or getattr(backend, "clock", None) or time.monotonic
         self.watchdog = Watchdog(self.limits.watchdog_timeout_s, self.clock)
         self.state_monitor = StateMonitor(kin.velocity_limits, self.limits)
         self._lock = threading.RLock()

@@ -15,6 +15,9 @@ What it models, as the real arm behaves (per Kinova's documentation and examples
 - Test hooks: `delay(method, s)` (longer than the call's timeout → TimeoutError, the request lost),
   `fail(method, exc, times)`, `link_down("udp"|"tcp")`, `freeze_feedback()` (the same frame again),
   `inject_fault(...)`, and `calls`: every call with its time, channel and timeout.
+- Its own clock (`clock`, a `FakeClock`): the firmware's motions, the calls' times and the calls' delays run
+  on it. Hand the same clock to the backend under test (`KortexArm(clock=...)`) and read it in the tests:
+  durations are then measured as the firmware and the backend saw them, not on the wall.
 """
 
 from __future__ import annotations
@@ -30,6 +33,46 @@ _REGISTRY: dict[str, "FakeGen3"] = {}
 VLIM_DEG_S = np.array([80.0] * 4 + [70.0] * 3)  # the Gen3's joint speed limits
 LIMITED = np.array([False, True, False, True, False, True, False])
 LIMIT_DEG = np.array([0, 138.0, 0, 152.0, 0, 128.0, 0])
+
+
+class FakeClock:
+    """Monotonic seconds as the test process lives them, blind to the stalls a loaded machine imposes on it.
+    Between two readings it counts the wall time, but never more than the CPU time the process used in
+    between plus one tick: a process that is not scheduled (or runs at a fraction of a core) does not see
+    its deadlines expire in the time it was kept waiting, while time it spends asleep counts in full (a
+    ticker thread reads the clock every `tick_s`; a stalled control thread's sleep is a real stall). Calling
+    it reads it; `sleep(s)` returns once s of it passed; `advance(s)` moves it on at once."""
+
+    def __init__(self, tick_s: float = 0.002):
+        self.tick_s = float(tick_s)
+        self._lock = threading.Lock()
+        self._wall, self._cpu = time.monotonic(), time.process_time()
+        self._now = self._wall  # starts at the wall's monotonic time, then goes its own way
+        self._stopped = threading.Event()
+        threading.Thread(target=self._tick, name="fake-clock", daemon=True).start()
+
+    def __call__(self) -> float:
+        with self._lock:
+            wall, cpu = time.monotonic(), time.process_time()
+            self._now += max(0.0, min(wall - self._wall, self.tick_s + (cpu - self._cpu)))
+            self._wall, self._cpu = wall, cpu
+            return self._now
+
+    def _tick(self) -> None:
+        while not self._stopped.wait(self.tick_s):
+            self()
+
+    def sleep(self, seconds: float) -> None:
+        end = self() + seconds
+        while (left := end - self()) > 0:
+            time.sleep(min(left, self.tick_s))
+
+    def advance(self, seconds: float) -> None:
+        with self._lock:
+            self._now += float(seconds)
+
+    def stop(self) -> None:
+        self._stopped.set()
 
 
 def lookup(ip: str) -> "FakeGen3":
@@ -75,16 +118,18 @@ class _Event:
 class FakeGen3:
     def __init__(self, ip: str = "192.0.2.10", username: str = "operator", password: str = "not-the-default",
                  actuators: int = 7, q_deg=None, gripper: bool = True, firmware=(2, 5, 2),
-                 servoing: str = "LOW_LEVEL_SERVOING"):
+                 servoing: str = "LOW_LEVEL_SERVOING", clock: FakeClock | None = None):
         from kortex_api.autogen.messages import Base_pb2
 
+        self._own_clock = clock is None
+        self.clock = clock or FakeClock()
         self.ip, self._username, self._password = ip, username, password
         self.actuators, self.gripper, self.firmware = actuators, gripper, firmware
         self.servoing_mode = getattr(Base_pb2, servoing)
         self.q = np.array(q_deg if q_deg is not None else [0.0, 20.0, 180.0, -120.0, 0.0, -60.0, 90.0], float)
         self.v = np.zeros(7)  # commanded joint speeds, deg/s
         self.traj: _Trajectory | None = None
-        self.t_last = time.monotonic()
+        self.t_last = self.clock()
         self.gripper_closed = 0.0  # 0 open … 1 closed
         self.estop_applied = False
         self.hw_estop = False
@@ -170,6 +215,8 @@ class FakeGen3:
             self._closed = True
             self._event_cond.notify_all()
         _REGISTRY.pop(self.ip, None)
+        if self._own_clock:
+            self.clock.stop()
 
     # -- transports and calls ---------------------------------------------------------------------------------
     def connect(self, transport, port: int) -> None:
@@ -204,16 +251,16 @@ class FakeGen3:
             detail = [js.value for js in payload.joint_speeds]
         elif method == "CreateSession":
             detail = payload.username  # never the password
-        self.calls.append(Call(time.monotonic(), channel, method, options.timeout_ms, detail))
+        self.calls.append(Call(self.clock(), channel, method, options.timeout_ms, detail))
         if channel in self.down:
-            time.sleep(timeout_s)
+            self.clock.sleep(timeout_s)
             raise TimeoutError(f"{method}: no answer within {options.timeout_ms} ms")
         delay = self.delays.get(method, 0.0)
         if delay:
             if delay > timeout_s:
-                time.sleep(timeout_s)
+                self.clock.sleep(timeout_s)
                 raise TimeoutError(f"{method}: no answer within {options.timeout_ms} ms")
-            time.sleep(delay)
+            self.clock.sleep(delay)
         queue = self.failures.get(method)
         if queue:
             exc = queue[0] if queue[-1] is None else queue.pop(0)
@@ -241,7 +288,7 @@ class FakeGen3:
             raise self._server_error("WRONG_SERVOING_MODE", "motion commands need single-level servoing")
 
     def _advance(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         dt = now - self.t_last
         self.t_last = now
         tr = self.traj
@@ -274,7 +321,7 @@ class FakeGen3:
     def _velocity(self) -> np.ndarray:
         tr = self.traj
         if tr is not None:
-            t = time.monotonic() - tr.start_t
+            t = self.clock() - tr.start_t
             k = int(np.searchsorted(tr.times, t, side="right")) - 1
             if 0 <= k < len(tr.times) - 1:
                 return (tr.angles[k + 1] - tr.angles[k]) / (tr.times[k + 1] - tr.times[k])
@@ -306,15 +353,15 @@ class FakeGen3:
         self._event_cond.notify_all()
 
     def _emit_abort(self, identifier: int, abort: str) -> None:
-        self._emit(time.monotonic(), "ACTION_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier, abort)
+        self._emit(self.clock(), "ACTION_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier, abort)
 
     def _dispatch(self) -> None:
         from kortex_api.autogen.messages import Base_pb2
 
         while True:
             with self._lock:
-                while not self._closed and (not self._events or self._events[0].at > time.monotonic()):
-                    wait = None if not self._events else max(0.0, self._events[0].at - time.monotonic())
+                while not self._closed and (not self._events or self._events[0].at > self.clock()):
+                    wait = None if not self._events else max(0.0, self._events[0].at - self.clock())
                     self._event_cond.wait(wait)
                 if self._closed:
                     return
@@ -358,7 +405,7 @@ class FakeGen3:
             m = fb.interconnect.gripper_feedback.motor.add()
             m.motor_id = 1
             m.position = float(100.0 * self.gripper_closed)
-        self.history.append((time.monotonic(), self.q.copy()))
+        self.history.append((self.clock(), self.q.copy()))
         return fb
 
     # -- methods -----------------------------------------------------------------------------------------------
@@ -474,7 +521,7 @@ class FakeGen3:
         e = self._report.trajectory_error_elements.add()
         e.error_type = getattr(Base_pb2, error_type)
         e.index, e.error_value, e.min_value, e.max_value, e.message = index, value, lo, hi, text
-        now = time.monotonic()
+        now = self.clock()
         self._emit(now, "ACTION_PREPROCESS_START", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
         self._emit(now + 0.002, "ACTION_PREPROCESS_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
 
@@ -514,7 +561,7 @@ class FakeGen3:
             j = int(np.argmax(bad))
             return self._reject(ident, "TRAJECTORY_ERROR_TYPE_INVALID_JOINT_POSITION", j,
                                 float(np.abs(angles[:, j]).max()), -LIMIT_DEG[j], LIMIT_DEG[j], "position limit")
-        now = time.monotonic()
+        now = self.clock()
         start = now + 0.01
         self.v = np.zeros(7)
         self.traj = _Trajectory(start, times, angles, self.q.copy(), ident)
