@@ -10,7 +10,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 
-DATA_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The shared data folder beside the checkout (../shared/data); D3F_DATA names it for a checkout elsewhere.
+DATA_ROOT = Path(os.environ.get("D3F_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 SEVEN_SCENES = DATA_ROOT / "7scenes"
 
 
@@ -78,11 +79,30 @@ def synth_scene():
     return scene, views, segs
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def seven_scenes():
     if not SEVEN_SCENES.is_dir():
         pytest.skip(f"real data folder {SEVEN_SCENES} is absent")
     return SEVEN_SCENES
+
+
+QUICK_DESCRIPTOR_EVAL = dict(gap=30, every=8, n=1000, tol_px=20.0)  # the descriptor benchmark's quick suite
+
+
+@pytest.fixture(scope="session")
+def seven_scenes_descriptors(seven_scenes):
+    """DAISY and the classical descriptor on the 7-Scenes pairs of the quick descriptor suite (every 8th pair
+    30 frames apart, 1000 points each, correct within 20 px), evaluated once for the tests that read it:
+    (pairs, {name: DescriptorScores}, pose disagreement per pair)."""
+    from shared.perception.descriptor_eval import evaluate_pairs, seven_scenes_pairs
+    from shared.perception.features import ClassicalFeatures, DaisyFeatures
+
+    q = QUICK_DESCRIPTOR_EVAL
+    pairs = seven_scenes_pairs(seven_scenes, gap=q["gap"])[::q["every"]]
+    scores, disagreement = evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures(),
+                                                                "classical": ClassicalFeatures()},
+                                          n=q["n"], tol_px=q["tol_px"])
+    return pairs, scores, disagreement
 
 
 @pytest.fixture

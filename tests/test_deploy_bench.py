@@ -152,11 +152,28 @@ def test_descriptor_benchmark_skips_without_data(tmp_path, capsys):
 
 @pytest.mark.slow
 @pytest.mark.realdata
-def test_descriptor_benchmark_on_7scenes(seven_scenes, capsys):
-    """The quick suite (every 8th pair): daisy and classical on the same pairs, with their ratios."""
+def test_descriptor_benchmark_on_7scenes(seven_scenes, seven_scenes_descriptors, capsys, monkeypatch):
+    """The quick suite (every 8th pair): daisy and classical on the same pairs, with their ratios. The
+    evaluation itself is the one the session already ran with these very arguments (the DAISY correspondence
+    test reads it too); any other call runs for real."""
     from shared import bench
+    from shared.perception import descriptor_eval
+    from tests.conftest import QUICK_DESCRIPTOR_EVAL as Q
 
+    pairs, scores, disagreement = seven_scenes_descriptors
+    real, used = descriptor_eval.evaluate_pairs, []
+
+    def evaluate_pairs(root, pairs_, backends, n=1000, tol_px=20.0, **kw):
+        if (Path(root) == Path(seven_scenes) and list(pairs_) == list(pairs) and n == Q["n"] and tol_px == Q["tol_px"]
+                and not kw and {k: type(v).__name__ for k, v in backends.items()} ==
+                {"daisy": "DaisyFeatures", "classical": "ClassicalFeatures"}):
+            used.append(True)
+            return scores, disagreement
+        return real(root, pairs_, backends, n=n, tol_px=tol_px, **kw)
+
+    monkeypatch.setattr(descriptor_eval, "evaluate_pairs", evaluate_pairs)
     results = bench.run("descriptor", quick=True, data=str(seven_scenes))
+    assert used == [True]  # the benchmark asked for exactly the session's evaluation
     de = results["descriptor"]
     assert de["pairs"] >= 10 and set(de["backends"]) == {"daisy", "classical"}
     d, c = de["backends"]["daisy"], de["backends"]["classical"]

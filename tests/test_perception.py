@@ -369,18 +369,15 @@ def test_classical_correspondence_on_7scenes(seven_scenes):
 
 @pytest.mark.slow
 @pytest.mark.realdata
-def test_daisy_correspondence_on_7scenes(seven_scenes):
+def test_daisy_correspondence_on_7scenes(seven_scenes_descriptors):
     """7-Scenes pairs 30 frames apart (every 8th pair of the folder), 1000 points each, nearest neighbour over
     the whole target map (see shared/perception/descriptor_eval.py). The target, ≥ 65 % within 20 px, is
     asserted on the pairs whose poses agree with the images (verified sparse SIFT matches within 8 px of the
     pose-and-depth projection): on the others the truth itself is off by 13–32 px here. Measured: 84 % on
     the 7 verified pairs of these 13 (3 of the other 6, with truth off by 27–32 px, under 15 %), 65 % on
     all 13; classical 31 % on all 13."""
-    from shared.perception.descriptor_eval import evaluate_pairs, seven_scenes_pairs
-
-    pairs = seven_scenes_pairs(seven_scenes, gap=30)[::8]
+    pairs, scores, disagreement = seven_scenes_descriptors  # shared with the descriptor benchmark's test
     assert len(pairs) >= 10
-    scores, disagreement = evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures()}, n=1000)
     acc = np.asarray(scores["daisy"].within_tol)
     verified = disagreement <= 8.0
     assert verified.sum() >= 4, disagreement
