@@ -109,8 +109,9 @@ def test_learned_push_plugs_into_the_planner():
 @pytest.mark.slow
 def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episodes(tmp_path):
     """A few simulated pushes, a tiny GNN, a short training: its rollouts on held-out episodes must already
-    be much closer to the simulated keypoints than leaving every keypoint where it was (measured: 0.34–0.41
-    of the baseline's error over three training seeds, mean over the steps; 0.21–0.47 at the end)."""
+    be much closer to the simulated keypoints than leaving every keypoint where it was (measured with 250
+    steps: 0.35–0.36 of the baseline's error over three training seeds, mean over the steps; 0.24 at the
+    end; 500 steps gave the same)."""
     from shared.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
 
     train_rec = simulate_pushes("push", 5, seed=0, pushes_per_episode=2, progress=False)
@@ -118,7 +119,7 @@ def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episod
     assert len(train_rec) >= 4 and len(test_rec) >= 2
     moved = [np.linalg.norm(r.points[-1] - r.points[0], axis=1).max() for r in train_rec]
     assert max(moved) > 0.03  # the data holds real pushes
-    model, losses = train(train_rec, steps=500, config=GnnConfig(hidden=32, layers=3), progress=False)
+    model, losses = train(train_rec, steps=250, config=GnnConfig(hidden=32, layers=3), progress=False)
     assert np.isfinite(losses).all() and losses[-20:].mean() < losses[:20].mean()
     m = evaluate(model, test_rec)
     assert m["gnn_mean_error_m"] < 0.6 * m["constant_mean_error_m"]
