@@ -10,7 +10,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import pytest
 
-DATA_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The shared data folder beside the checkout (../shared/data); D3F_DATA names it for a checkout elsewhere.
+DATA_ROOT = Path(os.environ.get("D3F_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 SEVEN_SCENES = DATA_ROOT / "7scenes"
 
 
@@ -24,6 +25,43 @@ def wait_for(pred, timeout_s: float = 5.0, poll_s: float = 0.01) -> bool:
             return True
         time.sleep(poll_s)
     return bool(pred())
+
+
+def wait_subscribed(session, *key_exprs: str, timeout_s: float = 15.0) -> bool:
+    """Wait until `session` knows, for every key, a subscriber in another session: from then on a put of this
+    session on that key is delivered there. Zenoh's matching status of a publisher, not a pause."""
+    import zenoh
+
+    pubs = [session.declare_publisher(k, allowed_destination=zenoh.Locality.REMOTE) for k in key_exprs]
+    try:
+        return wait_for(lambda: all(p.matching_status.matching for p in pubs), timeout_s)
+    finally:
+        for p in pubs:
+            p.undeclare()
+
+
+def wait_meshed(session, hub_session, timeout_s: float = 15.0) -> bool:
+    """Wait until a peer `session` that connected to `hub_session` has its own link to the hub and to every
+    other peer the hub has (gossip builds these links). Before that, a subscription it heard of through the
+    hub may have no link to deliver on yet."""
+    me = str(session.info.zid())
+
+    def meshed() -> bool:
+        want = {str(z) for z in hub_session.info.peers_zid()} - {me} | {str(hub_session.info.zid())}
+        return want <= {str(z) for z in session.info.peers_zid()}
+
+    return wait_for(meshed, timeout_s)
+
+
+def wait_queryable(session, key_expr: str, timeout_s: float = 15.0) -> bool:
+    """Wait until `session` knows a queryable on `key_expr` in another session (a querier's matching status)."""
+    import zenoh
+
+    querier = session.declare_querier(key_expr, allowed_destination=zenoh.Locality.REMOTE)
+    try:
+        return wait_for(lambda: querier.matching_status.matching, timeout_s)
+    finally:
+        querier.undeclare()
 
 
 def free_port() -> int:
@@ -41,11 +79,30 @@ def synth_scene():
     return scene, views, segs
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def seven_scenes():
     if not SEVEN_SCENES.is_dir():
         pytest.skip(f"real data folder {SEVEN_SCENES} is absent")
     return SEVEN_SCENES
+
+
+QUICK_DESCRIPTOR_EVAL = dict(gap=30, every=8, n=1000, tol_px=20.0)  # the descriptor benchmark's quick suite
+
+
+@pytest.fixture(scope="session")
+def seven_scenes_descriptors(seven_scenes):
+    """DAISY and the classical descriptor on the 7-Scenes pairs of the quick descriptor suite (every 8th pair
+    30 frames apart, 1000 points each, correct within 20 px), evaluated once for the tests that read it:
+    (pairs, {name: DescriptorScores}, pose disagreement per pair)."""
+    from shared.perception.descriptor_eval import evaluate_pairs, seven_scenes_pairs
+    from shared.perception.features import ClassicalFeatures, DaisyFeatures
+
+    q = QUICK_DESCRIPTOR_EVAL
+    pairs = seven_scenes_pairs(seven_scenes, gap=q["gap"])[::q["every"]]
+    scores, disagreement = evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures(),
+                                                                "classical": ClassicalFeatures()},
+                                          n=q["n"], tol_px=q["tol_px"])
+    return pairs, scores, disagreement
 
 
 @pytest.fixture
