@@ -110,4 +110,7 @@ def rng():
     return np.random.default_rng(1234)
 
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+# Before any test module imports mujoco (tests/test_sim.py does at collection): what `d3f` chooses by itself
+# on a host without a display (shared.sim.gl; tests/test_runtime.py checks that choice in fresh processes).
+if not os.environ.get("MUJOCO_GL"):
+    os.environ["MUJOCO_GL"] = "egl"
