@@ -459,14 +459,6 @@ class Supervisor:
                                                       for n, s, h, d in rows])
 
 
-def readiness(rows: list[tuple[str, str, str, str]]) -> str:
-    """"ready k/n (not yet: …)" over status rows (process, state, heartbeat status, detail): ready is what
-    `d3f health` accepts (`ok`, `degraded`); `starting`, silent, down and error are not."""
-    from shared.operations import HEALTH_OK
-
-    waiting = [n for n, _, h, _ in rows if h not in HEALTH_OK]
-    return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")
-
     def stop(self) -> None:
         """SIGTERM to every process (they exit within a second), SIGKILL to what is left after kill_after_s."""
         import signal
@@ -482,6 +474,15 @@ def readiness(rows: list[tuple[str, str, str, str]]) -> str:
         if self.bus is not None:
             self.bus.close()
             self.bus = None
+
+
+def readiness(rows: list[tuple[str, str, str, str]]) -> str:
+    """"ready k/n (not yet: …)" over status rows (process, state, heartbeat status, detail): ready is what
+    `d3f health` accepts (`ok`, `degraded`); `starting`, silent, down and error are not."""
+    from shared.operations import HEALTH_OK
+
+    waiting = [n for n, _, h, _ in rows if h not in HEALTH_OK]
+    return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")
 
 
 def _set_by_process(items: list[str]) -> dict:
