@@ -568,6 +568,12 @@ def run(suite: str, quick: bool = False, reference: bool = False, data: str | No
         results["recording"] = bench_recording(quick)
     if suite in ("pipeline", "all"):
         results["pipeline"] = bench_pipeline(quick, variants=variants)
+    if suite in ("gpu", "all"):
+        results["gpu"] = bench_gpu(quick)
+    if suite in ("contention", "all"):
+        from shared.bench_contention import bench_contention
+
+        results["contention"] = bench_contention(quick)
     return results
 
 
@@ -648,6 +654,12 @@ def print_results(results: dict) -> None:
         print(f"daisy vs classical: {r['accuracy_ratio']:.2f}× the accuracy, {r['speed_ratio']:.2f}× the images/s")
     if results.get("pipeline"):
         print_pipeline(results["pipeline"])
+    if results.get("gpu"):
+        print_gpu(results["gpu"])
+    if results.get("contention"):
+        from shared.bench_contention import print_contention
+
+        print_contention(results["contention"])
     tr = results.get("tracking")
     if tr:
         print(f"\ntracking: {tr['instances']} instances × {tr['keypoints'] // tr['instances']} keypoints, "
@@ -716,8 +728,8 @@ def _proc_sample(pid: int) -> tuple[float, float] | None:
 
 
 def _start_service(name: str, port: int, sets: list[str], log_dir: Path) -> subprocess.Popen:
-    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`. One OpenMP/BLAS
-    thread unless the environment says otherwise, as `d3f up` runs its children."""
+    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`; its thread budget
+    comes from that config (`threads`), as under `d3f up`."""
     repo = Path(__file__).resolve().parents[1]
     args = [sys.executable, "-m", "shared.cli", "service", name, "--config", f"deploy/services/{name}.yaml",
             "--set", f"rig={PIPELINE_RIG}", "--set", f"bus.connect=[tcp/127.0.0.1:{port}]"]
@@ -725,8 +737,6 @@ def _start_service(name: str, port: int, sets: list[str], log_dir: Path) -> subp
         args += ["--set", s]
     out = open(log_dir / f"{name}-{len(list(log_dir.iterdir()))}.log", "w")
     env = dict(os.environ, PYTHONPATH=str(repo))
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        env.setdefault(var, "1")
     return subprocess.Popen(args, cwd=repo, stdout=out, stderr=subprocess.STDOUT, env=env)
 
 
@@ -1065,6 +1075,254 @@ def _stage_costs(views, segs, strides=(4, 8), repeats: int = 2) -> dict:
     return res
 
 
+# -- one frame set through the fusion stage: the box path against the surface-seeded path ----------------------
+# Three objects on the simulated table: (category, seed, (x, y, yaw)) world metres and radians.
+FUSION_SET_OBJECTS = (("shoe", 1, (0.05, -0.12, 0.3)), ("box", 6, (0.15, 0.1, 0.0)), ("mug", 0, (-0.1, 0.12, 1.0)))
+FUSION_SET_STAGES = ("decode", "assembly", "back-projection", "mask dilation", "field evaluations", "filter and snap",
+                     "farthest point sampling", "features", "encode")
+
+
+def sim_frame_set(seed: int = 0) -> tuple[list[View], list[np.ndarray]]:
+    """One capture of the simulated tabletop with three objects (`FUSION_SET_OBJECTS`) by its four 480×640
+    cameras, with deploy/services/sim.yaml's depth noise (1 mm at 1 m, growing with depth²) and holes (0.2 % of
+    pixels): Views (world→camera extrinsics) and the sim-oracle segmentations (H, W) int32, instances 1..3."""
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render offscreen (read when mujoco is imported)
+    from shared.sim.objects import make_object
+    from shared.sim.tasks import quat_z
+    from shared.sim.world import SimConfig, SimWorld
+
+    objs = [make_object(kind, variant) for kind, variant, _ in FUSION_SET_OBJECTS]
+    world = SimWorld(SimConfig(depth_noise_std_m=0.001, depth_hole_fraction=0.002, seed=seed), objs)
+    try:
+        for obj, (_, _, (x, y, yaw)) in zip(objs, FUSION_SET_OBJECTS):
+            world.set_object_pose(obj.name, np.array([x, y, 0.001]), quat_z(yaw))
+        world.forward()
+        rendered = world.render_all()
+    finally:
+        world.close()
+    views = [View(r.depth_m, r.intrinsics, r.world_to_camera, r.color, camera_id=str(i)) for i, r in enumerate(rendered)]
+    return views, [r.seg for r in rendered]
+
+
+def frame_set_blobs(views, segs, feature_backend=None, rig: str = PIPELINE_RIG) -> dict:
+    """The encoded messages of one frame set as the fusion service receives them, {(camera, part): bytes}: an
+    RgbdFrame and sim-oracle InstanceMasks per camera and, with a feature backend, its float16 FeatureMap."""
+    from shared.codec import encode
+    from shared.messages import FeatureMap, InstanceMasks, RgbdFrame
+
+    out = {}
+    for v, seg in zip(views, segs):
+        ids = np.unique(seg[seg > 0]).astype(np.int32)
+        out[(v.camera_id, "rgbd")] = encode(RgbdFrame(rig=rig, seq=1, stamp_ns=1, camera_id=v.camera_id, color=v.color,
+                                                      depth=v.depth_m, intrinsics=v.intrinsics,
+                                                      world_to_camera=v.world_to_camera))
+        out[(v.camera_id, "masks")] = encode(InstanceMasks(
+            rig=rig, seq=1, stamp_ns=1, camera_id=v.camera_id, frame_seq=1, backend="sim-oracle",
+            labels=[f"object_{i}" for i in ids], label_map=seg.astype(np.int32), scores=np.ones(len(ids), np.float32),
+            instance_ids=ids))
+        if feature_backend is not None:
+            f = feature_backend.extract(v.color)
+            out[(v.camera_id, "features")] = encode(FeatureMap(
+                rig=rig, seq=1, stamp_ns=1, camera_id=v.camera_id, frame_seq=1, backend=feature_backend.name,
+                scale=f.scale, feats=f.feats.astype(np.float16)))
+    return out
+
+
+def _nearest_mm(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance (len(a),) millimetres from each point of a (n, 3) to the nearest of b (m, 3), metres."""
+    if not len(a):
+        return np.zeros(0)
+    if not len(b):
+        return np.full(len(a), np.inf)
+    ta, tb = torch.from_numpy(np.asarray(a, np.float64)), torch.from_numpy(np.asarray(b, np.float64))
+    return np.concatenate([torch.cdist(ta[i:i + 256], tb).min(1).values.numpy() for i in range(0, len(ta), 256)]) * 1e3
+
+
+def _same_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether each point of a (n, 3) is a point of b (m, 3), coordinate for coordinate (float32 bits): (n,) bool."""
+    rows = np.dtype((np.void, 12))
+    return np.isin(np.ascontiguousarray(a, np.float32).view(rows).ravel(),
+                   np.ascontiguousarray(b, np.float32).view(rows).ravel())
+
+
+def keypoint_agreement(new, box) -> dict:
+    """How keypoints `new` of a frame set relate to the box path's `box` (KeypointResults, `box` with its accepted
+    points): the instances each has keypoints of; per instance the largest distance (mm) from a new keypoint to the
+    nearest point the box path accepted for that instance, the share within 1 mm, the share of new accepted points
+    that are box-accepted points (the same float32 coordinates) when `new` has them, and the spread of each path's
+    keypoints over the box path's accepted points (99th percentile of the distance to the nearest keypoint, mm)."""
+    out = {"instances_new": sorted({int(i) for i in new.instance}), "instances_box": sorted({int(i) for i in box.instance}),
+           "per_instance": {}}
+    out["same_instances"] = out["instances_new"] == out["instances_box"]
+    for i in out["instances_new"]:
+        acc = box.accepted.get(i, np.zeros((0, 3), np.float32))
+        d = _nearest_mm(new.points[new.instance == i], acc)
+        r = {"keypoints": int(d.size), "max_mm": float(d.max()), "within_1mm": float((d <= 1.0).mean()),
+             "candidates_box": box.candidates_per_instance.get(i, 0), "candidates_new": new.candidates_per_instance[i],
+             "spread_p99_box_mm": float(np.percentile(_nearest_mm(acc, box.points[box.instance == i]), 99)),
+             "spread_p99_new_mm": float(np.percentile(_nearest_mm(acc, new.points[new.instance == i]), 99))}
+        if new.accepted is not None:
+            r["accepted_exact"] = float(_same_points(new.accepted[i], acc).mean()) if len(new.accepted[i]) else 1.0
+        out["per_instance"][i] = r
+    per = out["per_instance"].values()
+    out["max_mm"] = max((r["max_mm"] for r in per), default=0.0)
+    out["within_1mm"] = float(np.mean([r["within_1mm"] for r in per])) if per else 1.0
+    return out
+
+
+def bench_fusion_set(quick: bool = False, per_instance: int = 100, views=None, segs=None) -> dict:
+    """The CPU (time.process_time, one torch thread as the service runs) of one 4-camera 480×640 frame set of
+    `sim_frame_set` in the fusion stage, per stage (`FUSION_SET_STAGES`: decode of its messages, assembly of
+    views, masks and layers, the keypoint stages, encode of the KeypointSet), for the box path (before) and the
+    surface-seeded path (after), with masks from the bus (sim-oracle) and as descriptors the pool's DAISY
+    FeatureMaps (`features: bus`, as deploy/sim.yaml) or the fused colour; 3 instances × `per_instance`
+    keypoints. Medians of 5 sets after one warm-up (2 with `quick`), and the keypoints' agreement
+    (`keypoint_agreement`) of the warm-up sets."""
+    from shared.codec import decode, encode
+    from shared.messages import KeypointSet
+    from shared.perception.features import make_feature_backend
+    from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig
+
+    if views is None:
+        views, segs = sim_frame_set()
+    repeats = 2 if quick else 5
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    cams = [v.camera_id for v in views]
+    try:
+        blobs = frame_set_blobs(views, segs, make_feature_backend({"type": "daisy"}))
+        out = {"cameras": len(views), "image": list(views[0].depth_m.shape), "per_instance": per_instance,
+               "repeats": repeats, "cases": {}}
+        for feats in ("bus", "color"):
+            parts = ("rgbd", "masks") + (("features",) if feats == "bus" else ())
+            case = out["cases"][feats] = {}
+            results = {}
+            for path in ("box", "surface"):
+                fuser = FrameSetFuser(FusionServiceConfig(rig=PIPELINE_RIG, cameras=cams, features=feats, masks="bus",
+                                                          per_instance=per_instance, keypoints=path))
+                runs = []
+                for rep in range(repeats + 1):
+                    prof: dict = {}
+                    t0 = time.process_time()
+                    entry = {(c, p): decode(blobs[(c, p)]) for c in cams for p in parts}
+                    prof["decode"] = time.process_time() - t0
+                    fused = fuser(entry, profile=prof, keep_accepted=rep == 0)
+                    t1 = time.process_time()
+                    kp = fused.keypoints
+                    encode(KeypointSet(rig=PIPELINE_RIG, seq=1, stamp_ns=1, labels=fused.labels, points=kp.points,
+                                       instance=kp.instance.astype(np.int32), feats=kp.feats.astype(np.float32),
+                                       instance_ids=fused.instance_ids))
+                    t2 = time.process_time()
+                    prof["encode"] = t2 - t1
+                    prof["total"] = t2 - t0
+                    if rep == 0:
+                        results[path] = kp
+                    else:
+                        runs.append(prof)
+                case[path] = {"stages_ms": {k: 1e3 * float(np.median([r.get(k, 0.0) for r in runs]))
+                                            for k in FUSION_SET_STAGES + ("total",)},
+                              "evaluated_points": results[path].evaluated_points,
+                              "keypoints": int(len(results[path].points))}
+            case["ratio"] = case["box"]["stages_ms"]["total"] / case["surface"]["stages_ms"]["total"]
+            case["agreement"] = keypoint_agreement(results["surface"], results["box"])
+        out["instances"] = out["cases"]["bus"]["agreement"]["instances_box"]
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def print_fusion_set(fs: dict) -> None:
+    print(f"  fusion of one frame set ({fs['cameras']} cameras of {fs['image'][0]}×{fs['image'][1]}, the simulated "
+          f"tabletop, {len(fs['instances'])} instances × {fs['per_instance']} keypoints, sim-oracle masks): CPU ms "
+          f"(time.process_time, one thread), median of {fs['repeats']} sets, box path (before) → surface-seeded "
+          f"path (after)")
+    for feats, c in fs["cases"].items():
+        b, s = c["box"]["stages_ms"], c["surface"]["stages_ms"]
+        what = "the pool's DAISY FeatureMaps (features: bus)" if feats == "bus" else "fused colour (features: color)"
+        print(f"   descriptors {what}: total {b['total']:.0f} → {s['total']:.0f} ms ({c['ratio']:.1f}× less); "
+              + ", ".join(f"{k} {b[k]:.0f} → {s[k]:.0f}" for k in FUSION_SET_STAGES)
+              + f"; field evaluations {c['box']['evaluated_points']:,} → {c['surface']['evaluated_points']:,} points")
+        a = c["agreement"]
+        per = a["per_instance"].values()
+        exact = [r["accepted_exact"] for r in per if "accepted_exact" in r]
+        print(f"    agreement: instances {a['instances_box']} → {a['instances_new']} (same: {a['same_instances']}); "
+              f"every keypoint within {a['max_mm']:.3f} mm of a point the box path accepts for its instance "
+              f"({100 * a['within_1mm']:.1f} % within 1 mm); " + (f"{100 * min(exact):.1f} % of the accepted points are "
+              "the box path's; " if exact else "") + "spread (p99 distance of the box path's points to the nearest "
+              "keypoint) " + ", ".join(f"{r['spread_p99_box_mm']:.1f} → {r['spread_p99_new_mm']:.1f}" for r in per)
+              + " mm; candidates " + ", ".join(f"{r['candidates_box']} → {r['candidates_new']}" for r in per))
+
+
+def bench_gpu(quick: bool = False) -> dict:
+    """On a CUDA device: DINOv2 ViT-L/14 in float16 on 480×640 images (a 672×896 input, 48×64×1024 maps), images/s
+    with the maps' copy back to the host, as a worker publishes them; the weights are random, from a Dinov2Config of
+    ViT-L/14's size (none can be downloaded here; the arithmetic is the model's). Then frame sets/s of the fusion
+    stage on the device (device: cuda, the code path the CPU runs) for one 4-camera frame set of the simulator with
+    those maps as the pool's FeatureMaps and sim-oracle masks, 3 instances × 100 keypoints, decode included; and the
+    same set on the CPU in one thread. Without a CUDA device: {"skipped": why}, nothing measured."""
+    import tempfile
+
+    if not torch.cuda.is_available():
+        return {"skipped": "no CUDA device here (torch.cuda.is_available() is false): nothing measured"}
+    from transformers import Dinov2Config, Dinov2Model
+
+    from shared.codec import decode
+    from shared.perception.features import Dinov2Features
+    from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig
+
+    out: dict = {"device": torch.cuda.get_device_name(0), "image": [480, 640]}
+    views, segs = sim_frame_set()
+    with tempfile.TemporaryDirectory() as d:
+        torch.manual_seed(0)
+        Dinov2Model(Dinov2Config(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16,
+                                 intermediate_size=4096)).save_pretrained(d)
+        backend = Dinov2Features(d, device="cuda", dtype="float16")
+        for v in views:  # warm-up: kernels, allocator
+            backend.extract(v.color)
+        n = 8 if quick else 40
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for i in range(n):
+            res = backend.extract(views[i % len(views)].color)
+        out["dinov2_vit_l14_fp16_images_per_s"] = n / (time.perf_counter() - t0)
+        out["dinov2_map"] = list(res.feats.shape)
+        blobs = frame_set_blobs(views, segs, backend)
+        backend = None
+    torch.cuda.empty_cache()
+    cams = [v.camera_id for v in views]
+    threads = torch.get_num_threads()
+    try:
+        for device in ("cuda", "cpu"):
+            if device == "cpu":
+                torch.set_num_threads(1)
+            fuser = FrameSetFuser(FusionServiceConfig(cameras=cams, features="bus", masks="bus", per_instance=100,
+                                                      device=device))
+            sets = 3 if quick else 10
+            for rep in range(sets + 1):
+                if rep == 1:  # the first set warms up
+                    torch.cuda.synchronize()
+                    t0 = time.perf_counter()
+                fused = fuser({k: decode(b) for k, b in blobs.items()})
+            torch.cuda.synchronize()
+            out[f"fusion_{device}_sets_per_s"] = sets / (time.perf_counter() - t0)
+            out[f"fusion_{device}_keypoints"] = int(len(fused.keypoints.points))
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def print_gpu(g: dict) -> None:
+    if "skipped" in g:
+        print(f"\ngpu: skipped: {g['skipped']}")
+        return
+    print(f"\ngpu ({g['device']}): DINOv2 ViT-L/14 float16 (random weights from a Dinov2Config of ViT-L/14's size) "
+          f"{g['dinov2_vit_l14_fp16_images_per_s']:.1f} images/s on {g['image'][0]}×{g['image'][1]} (maps "
+          f"{'×'.join(map(str, g['dinov2_map']))}, copied to the host); fusion of a 4-camera frame set with those maps "
+          f"(sim-oracle masks, {g['fusion_cuda_keypoints']} keypoints): {g['fusion_cuda_sets_per_s']:.1f} sets/s on the "
+          f"GPU, {g['fusion_cpu_sets_per_s']:.1f} sets/s on the CPU in one thread")
+
+
 def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: float = 2.0,
                    feature_dtype: str = "float16", variants: list[str] | None = None) -> dict:
     """The closed loop's perception as real processes: `d3f service dispatcher`, N × `d3f service extractor`
@@ -1076,7 +1334,8 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     all without) and worker count: capacity (sets/s with 2 sets outstanding; not with `quick`) and the cameras'
     rate, with latency capture → features / keypoints / tracks (median, p95), its split into compute, waiting
     and transport (encode + send + receive + decode of every hop on the critical path), CPU and memory per
-    process."""
+    process. Before all that, one frame set of the simulator through the fusion stage, box path against
+    surface-seeded path, stage by stage (`bench_fusion_set`)."""
     import tempfile
 
     from shared.core.synth import SynthScene
@@ -1089,6 +1348,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     views, segs = scene.views()
     seconds = 4.0 if quick else 10.0
     strides = sorted({PIPELINE_VARIANTS[v]["stride"] for v in variants})
+    fusion_set = bench_fusion_set(quick)
     stage_costs = _stage_costs(views, segs, strides, repeats=1 if quick else 3)
     log_dir = Path(tempfile.mkdtemp(prefix="d3f-bench-pipeline-"))
     port = _free_port()
@@ -1097,7 +1357,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     out = {"cameras": len(views), "image": list(views[0].color.shape[:2]), "backend": "daisy",
            "feature_dtype": feature_dtype, "camera_rate_hz": camera_rate_hz, "logs": str(log_dir),
            "targets": PIPELINE_TARGETS, "variants": {}, "load_average_1min_at_start": os.getloadavg()[0],
-           "stage_cpu_ms": stage_costs}
+           "stage_cpu_ms": stage_costs, "fusion_set": fusion_set}
     running = {"stride": None, "tracker": None}
     started = 0
     try:
@@ -1200,6 +1460,8 @@ def print_pipeline(pl: dict) -> None:
               f"{c['frame_encode']:.1f}, decode {c['frame_decode']:.1f} ms; fusion {c['fusion_per_set']:.0f} ms per "
               f"set; tracker {c['tracker_bus_per_set']:.0f} ms per set with the pool's maps, "
               f"{c['tracker_daisy_per_set']:.0f} ms computing DAISY itself")
+    if pl.get("fusion_set"):
+        print_fusion_set(pl["fusion_set"])
     for vname, var in pl["variants"].items():
         print(f"  variant {vname}: {var['about']} (DAISY stride {var['stride']}, tracker {' '.join(var['tracker'])})")
         for n, phases in var["workers"].items():

@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks (figures and ratios against in-process baselines)")
     p.add_argument("suite", choices=["fusion", "sim", "perception", "descriptor", "tracking", "planning", "recording",
-                                     "pipeline", "all"])
+                                     "pipeline", "contention", "gpu", "all"])
     p.add_argument("--json", action="store_true", help="print results as JSON")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.add_argument("--reference", action="store_true",
@@ -360,6 +360,9 @@ def _recording_command(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from shared.sim.gl import choose_gl_backend
+
+    choose_gl_backend()  # every command that renders (bench, eval, sim render, demo, service sim) runs headless
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

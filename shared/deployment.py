@@ -372,11 +372,9 @@ class Supervisor:
         self.extra_sets = extra_sets or {}  # process name → extra overrides
         env = dict(os.environ)
         env.setdefault("MUJOCO_GL", "egl")
-        # Several numeric processes on one machine: one thread each, or their thread pools (torch, OpenMP)
-        # spin against each other (measured here: fusion of one set 1.3 s alone, 14–28 s beside the others).
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            env.setdefault(var, "1")
-        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # and idle workers sleep rather than spin
+        # Each service sets its numeric thread budget from its own config (`threads`, shared.node.thread_budget),
+        # as it does under `d3f service` and compose; idle OpenMP workers sleep rather than spin.
+        env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         self.procs: list[Supervised] = []
         python = python or sys.executable
         for proc in dep.processes:
@@ -453,9 +451,21 @@ class Supervisor:
         return rows
 
     def format_status(self) -> str:
+        """The status table, under a line that counts the processes ready (heartbeat `ok` or `degraded`, as
+        `d3f health` counts them: `starting` is not ready yet)."""
         rows = self.status_rows()
         width = max(len(r[0]) for r in rows)
-        return "\n".join(f"  {n:<{width}}  {s:<28} {h:<12} {d}"[:160] for n, s, h, d in rows)
+        return "\n".join([f"  {readiness(rows)}"] + [f"  {n:<{width}}  {s:<28} {h:<12} {d}"[:160]
+                                                      for n, s, h, d in rows])
+
+
+def readiness(rows: list[tuple[str, str, str, str]]) -> str:
+    """"ready k/n (not yet: …)" over status rows (process, state, heartbeat status, detail): ready is what
+    `d3f health` accepts (`ok`, `degraded`); `starting`, silent, down and error are not."""
+    from shared.operations import HEALTH_OK
+
+    waiting = [n for n, _, h, _ in rows if h not in HEALTH_OK]
+    return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")
 
     def stop(self) -> None:
         """SIGTERM to every process (they exit within a second), SIGKILL to what is left after kill_after_s."""
