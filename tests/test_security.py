@@ -3,11 +3,13 @@ configurations of deploy/zenoh/ (mutual TLS or user/password, access control by 
 passwords are made by the test, and clients of every identity try what their identity must not do.
 
 Every negative check has a positive control on the same keys (the permitted identity's message arrives), so
-"nothing arrived" cannot come from a broken setup."""
+"nothing arrived" cannot come from a broken setup, and a fence (`Fences`): nothing arrived *yet* is not taken
+for nothing will."""
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import stat
@@ -32,7 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 RIG = "secrig"
 IDENTITIES = list(acl.POLICY)
-SETTLE_S = 0.4  # after the positive control arrived: how long a forged sample gets to show up too
+# The one check with no fence to send (a late joiner's query of the publishers' caches, see its test): how long
+# a forged cached sample gets to show up after the real one.
+SETTLE_S = 0.4
 
 
 @pytest.fixture(scope="module")
@@ -125,6 +129,57 @@ def _arrived(got: list, payload: bytes, timeout_s: float = 5.0) -> bool:
     return wait_for(lambda: payload in got, timeout_s)
 
 
+_FENCE_IDS = itertools.count()
+
+
+def _alive_fence(clients: "Sessions", watcher: str, ident: str) -> None:
+    """The liveliness fence: `ident` declares one of its own tokens (every identity may) and `watcher` waits to
+    see it; the router took `ident`'s earlier declarations (tokens, queryables) before it. A token declared
+    as the watcher subscribes may be missed (see the pool dispatch test): then another one is declared."""
+    seen: list = []
+    clients(watcher).liveliness().declare_subscriber(keys.alive(RIG, ident, "x").rsplit("/", 1)[0] + "/*",
+                                                     lambda s: seen.append(str(s.key_expr)), history=True)
+    for _ in range(10):
+        token = keys.alive(RIG, ident, f"fence{next(_FENCE_IDS)}")
+        clients(ident).liveliness().declare_token(token)
+        if wait_for(lambda: token in seen, 1.0):
+            return
+    raise AssertionError(f"{watcher} never saw a token of {ident}: {seen}")
+
+
+class Fences:
+    """Order, not time, says when a forged sample would have arrived. Each sender puts on its own heartbeat
+    key (every identity may, and every identity may read heartbeats) after its other puts; the router handles
+    one link's messages in order and forwards them to a listener in order, so once a listener has a sender's
+    fence, whatever of that sender's puts before it the router let through is there already. `ready()`
+    first: the listeners' fence subscriptions, declared after their other subscriptions on the same
+    sessions, have reached the router (so have the others), before anything is forged."""
+
+    def __init__(self, clients: "Sessions", senders, listeners):
+        self.clients, self.senders = clients, list(senders)
+        self.got = {(s, l): _collect(clients(l), keys.heartbeat(RIG, s)) for s in self.senders for l in listeners}
+        self._n = 0
+
+    def _round(self, word: str, senders) -> None:
+        self._n += 1
+        mark = f"{word}-{self._n}".encode()
+        todo = [(s, l) for (s, l) in self.got if s in senders]
+
+        def through() -> bool:
+            for s in senders:
+                self.clients(s).put(keys.heartbeat(RIG, s), mark)
+            return all(mark in self.got[k] for k in todo)
+
+        assert wait_for(through, 10, poll_s=0.1), [k for k in todo if mark not in self.got[k]]
+
+    def ready(self) -> None:
+        self._round("probe", self.senders)
+
+    def close(self, *senders: str) -> None:
+        """After the forged puts of `senders` (default: every sender)."""
+        self._round("fence", senders or self.senders)
+
+
 # -- authentication ---------------------------------------------------------------------------------------
 def test_a_client_without_a_valid_certificate_cannot_connect(router, certs):
     certs_dir, rogue = certs
@@ -164,12 +219,14 @@ def test_the_extractor_cannot_command_the_arm_nor_fake_its_targets_or_state(clie
     hardware = _collect(clients("arm#sub"), keys.hardware_state(RIG))
     targets = _collect(clients("sim#sub"), keys.joint_target(RIG))
     arm_state = _collect(clients("planner#sub"), keys.arm_state(RIG))
-    time.sleep(0.3)  # subscriptions reach the router
+    fences = Fences(clients, ["extractor"], ["arm#sub", "sim#sub", "planner#sub"])
+    fences.ready()
     ex = clients("extractor")
     forged = {keys.arm_command(RIG): _command(source="extractor"), keys.joint_target(RIG): _command(source="ex-jt"),
               keys.hardware_state(RIG): _state(seq=666), keys.arm_state(RIG): _state(seq=667, mode="ready")}
     for key, payload in forged.items():
         _put_both_ways(ex, key, payload)
+    fences.close()
     # Controls: the permitted identity of each key gets through.
     ok_cmd, ok_jt, ok_hw, ok_state = _command(seq=2), _command(source="arm", seq=3), _state(seq=4), _state(seq=5)
     clients("planner").put(keys.arm_command(RIG), ok_cmd)
@@ -178,7 +235,6 @@ def test_the_extractor_cannot_command_the_arm_nor_fake_its_targets_or_state(clie
     clients("arm").put(keys.arm_state(RIG), ok_state)
     assert _arrived(commands, ok_cmd) and _arrived(targets, ok_jt) and _arrived(hardware, ok_hw)
     assert _arrived(arm_state, ok_state)
-    time.sleep(SETTLE_S)
     assert forged[keys.arm_command(RIG)] not in commands
     assert forged[keys.joint_target(RIG)] not in targets
     assert forged[keys.hardware_state(RIG)] not in hardware
@@ -187,23 +243,24 @@ def test_the_extractor_cannot_command_the_arm_nor_fake_its_targets_or_state(clie
 
 def test_only_the_planner_may_command_the_arm(clients):
     commands = _collect(clients("arm#sub"), keys.arm_command(RIG))
-    time.sleep(0.3)
     others = [i for i in IDENTITIES if i != "planner"]
+    fences = Fences(clients, others, ["arm#sub"])
+    fences.ready()
     sent = {}
     for seq, ident in enumerate(others, start=10):
         sent[ident] = _command(source=ident, seq=seq)
         _put_both_ways(clients(ident), keys.arm_command(RIG), sent[ident])
+    fences.close()
     control = _command(source="planner", seq=99)
     pub = clients("planner").declare_publisher(keys.arm_command(RIG))  # the way the planner really sends
     assert wait_for(lambda: (pub.put(control), control in commands)[1], 5, poll_s=0.1)
-    time.sleep(SETTLE_S)
     leaked = [ident for ident, payload in sent.items() if payload in commands]
     assert leaked == []
 
 
 def test_the_estop_key_is_open_to_every_identity(clients):
     got = _collect(clients("arm#sub"), keys.arm_estop(RIG))
-    time.sleep(0.3)
+    Fences(clients, IDENTITIES, ["arm#sub"]).ready()  # the router has the subscription before the one-off puts
     sent = {ident: _command(kind="estop", source=ident, seq=i) for i, ident in enumerate(IDENTITIES, start=1)}
     for ident, payload in sent.items():
         clients(ident).put(keys.arm_estop(RIG), payload)
@@ -235,27 +292,34 @@ def test_readers_read_but_cannot_write(clients):
     viewer_sees = _collect(clients("viewer#sub"), f"d3f/{RIG}/**")
     recorder_sees = _collect(clients("recorder#sub"), f"d3f/{RIG}/**")
     fusion_in = _collect(clients("fusion#sub"), keys.all_rgbd(RIG))
-    time.sleep(0.3)
+    fences = Fences(clients, ["viewer", "recorder"], ["fusion#sub"])
+    fences.ready()
     frame_like = b"\x00frame"
     for ident in ("viewer", "recorder"):
         _put_both_ways(clients(ident), keys.rgbd(RIG, "0"), frame_like + ident.encode())
+    fences.close()
     real = b"\x00frame-from-sim"
     clients("sim").put(keys.rgbd(RIG, "0"), real)
     assert _arrived(fusion_in, real) and _arrived(viewer_sees, real) and _arrived(recorder_sees, real)
-    time.sleep(SETTLE_S)
     assert [p for p in fusion_in if p != real] == []
     # The dispatcher reads the camera keys and writes features; not the other way round. The extractor (a
     # pool worker: jobs in, replies out) does neither.
     disp_in = _collect(clients("dispatcher#sub"), keys.all_rgbd(RIG))
     ex_in = _collect(clients("extractor#sub"), keys.all_rgbd(RIG))
     feats = _collect(clients("fusion#sub"), keys.all_features(RIG))
-    time.sleep(0.3)
+    # The extractor's listener fences on the sim (whose frame it must not get), the others on the forgers.
+    fences = Fences(clients, ["dispatcher"], ["dispatcher#sub"])
+    to_fusion = Fences(clients, ["extractor"], ["fusion#sub"])
+    from_sim = Fences(clients, ["sim"], ["extractor#sub"])
+    for f in (fences, to_fusion, from_sim):
+        f.ready()
     clients("sim").put(keys.rgbd(RIG, "1"), real + b"1")
     clients("dispatcher").put(keys.features(RIG, "1"), b"feat")
     clients("dispatcher").put(keys.rgbd(RIG, "1"), b"not-a-camera")
     _put_both_ways(clients("extractor"), keys.features(RIG, "1"), b"feat-from-a-worker")
+    for f in (fences, to_fusion, from_sim):
+        f.close()
     assert _arrived(disp_in, real + b"1") and _arrived(feats, b"feat")
-    time.sleep(SETTLE_S)
     assert b"not-a-camera" not in disp_in
     assert ex_in == [] and b"feat-from-a-worker" not in feats
 
@@ -269,8 +333,15 @@ def test_the_pool_dispatch_works_through_the_router(clients):
                                          history=True)
     # A token declared in the very instant the watcher's two sessions opened is missed about once in eight
     # runs through the ACL router (neither the history nor the live path delivers it); the dispatcher is
-    # up well before its workers in a deployment, so the watcher settles first here too.
-    time.sleep(SETTLE_S)
+    # up well before its workers in a deployment, so here the watcher first sees a probe token of the
+    # extractor's (declared again until it does).
+    probe = keys.worker_token(RIG, "features", "probe")
+    for _ in range(10):
+        token = ex.liveliness().declare_token(probe)
+        if wait_for(lambda: probe in joined, 1.0):
+            break
+        token.undeclare()
+    assert probe in joined, joined
     ex.liveliness().declare_token(keys.worker_token(RIG, "features", "w1"))
     clients("viewer").liveliness().declare_token(keys.worker_token(RIG, "features", "fake"))
     ex.declare_queryable("d3f/secrig/jobs/features/w1", lambda q: q.reply(q.key_expr, b"features-of-" + q.payload.to_bytes()))
@@ -279,12 +350,12 @@ def test_the_pool_dispatch_works_through_the_router(clients):
     assert wait_for(lambda: (replies.extend(r.ok.payload.to_bytes() for r in disp.get(
         "d3f/secrig/jobs/features/w1", payload=b"frame", timeout=1.0) if r.ok), bool(replies))[1], 6, poll_s=0.2)
     assert replies[0] == b"features-of-frame"
-    time.sleep(SETTLE_S)
+    _alive_fence(clients, "dispatcher", "viewer")  # after the viewer's forged worker token
     assert keys.worker_token(RIG, "features", "fake") not in joined
     # The recorder answers queries on d3f/**, but never a job: no forged results for the dispatcher.
     clients("recorder").declare_queryable("d3f/secrig/jobs/features/w2", lambda q: q.reply(q.key_expr, b"forged"))
     clients("extractor#2").declare_queryable("d3f/secrig/jobs/features/w2", lambda q: q.reply(q.key_expr, b"real"))
-    time.sleep(0.3)
+    _alive_fence(clients, "dispatcher", "recorder")  # the router has the recorder's queryable, if it took it
     got = []
     assert wait_for(lambda: (got.extend(r.ok.payload.to_bytes() for r in disp.get(
         "d3f/secrig/jobs/features/w2", target=zenoh.QueryTarget.ALL, timeout=1.0) if r.ok), b"real" in got)[1], 6,
@@ -301,7 +372,9 @@ def test_a_replay_of_the_attack_scripts_through_the_router_moves_nothing(clients
     arm_hw = _collect(clients("arm#sub"), keys.hardware_state(RIG))
     sim_jt = _collect(clients("sim#sub"), keys.joint_target(RIG))
     viewer = _collect(clients("viewer#sub"), f"d3f/{RIG}/arm/**")
-    time.sleep(0.3)
+    attackers = ("viewer", "recorder", "extractor", "dispatcher", "fusion", "tracker", "operator", "camera")
+    fences = Fences(clients, attackers, ["arm#sub", "sim#sub"])
+    fences.ready()
     recorded = [_command(seq=s) for s in (1, 2)]  # the planner's real commands, as the viewer records them
     for p in recorded:
         clients("planner").put(keys.arm_command(RIG), p)
@@ -313,14 +386,14 @@ def test_a_replay_of_the_attack_scripts_through_the_router_moves_nothing(clients
         keys.hardware_state(RIG): [_state(seq=10**12 + k) for k in range(3)],
         keys.joint_target(RIG): [_command(source="attacker", seq=20 + k) for k in range(3)],
     }
-    for ident in ("viewer", "recorder", "extractor", "dispatcher", "fusion", "tracker", "operator", "camera"):
+    for ident in attackers:
         for key, payloads in attacks.items():
             for p in payloads:
                 _put_both_ways(clients(ident), key, p)
+    fences.close()
     control = _command(seq=100)
     clients("planner").put(keys.arm_command(RIG), control)
     assert _arrived(arm_cmd, control)
-    time.sleep(SETTLE_S)
     assert arm_cmd == [control] and arm_hw == [] and sim_jt == []
 
 
@@ -393,12 +466,13 @@ def test_usrpwd_authenticates_and_the_same_policy_applies(tmp_path):
         arm, planner, ex = client("arm"), client("planner"), client("extractor")
         sessions += [arm, planner, ex]
         got = _collect(arm, keys.arm_command(RIG))
-        time.sleep(0.3)
+        fences = Fences({"arm": arm, "extractor": ex}.__getitem__, ["extractor"], ["arm"])
+        fences.ready()
         _put_both_ways(ex, keys.arm_command(RIG), _command(source="extractor"))
+        fences.close()
         control = _command(seq=5)
         planner.put(keys.arm_command(RIG), control)
         assert _arrived(got, control)
-        time.sleep(SETTLE_S)
         assert got == [control]
     finally:
         for s in sessions:
@@ -688,7 +762,9 @@ def test_late_joiners_get_the_latched_value_only_from_its_publisher(router, cert
                                                       publisher_detection=True)
         pub.put(b"the-goal")
         forger.put(b"forged-goal")
-        time.sleep(0.3)
+        named = {"sim": sim, "extractor": ex}.__getitem__
+        _alive_fence(named, "extractor", "sim")  # both caches and their tokens are as far as the router lets
+        _alive_fence(named, "sim", "extractor")  # them before the planner joins
         got: list = []
         planner = session("planner")
         opened.append(planner)
@@ -746,7 +822,8 @@ def test_the_real_sim_and_arm_services_behind_the_secured_router(router, certs, 
         target = goal(planner, "planner", 0.3)
         assert wait_for(lambda: np.abs(hardware[-1].joint_positions - target).max() < 0.01, 20), \
             [e.message for e in errors]
-        assert states[-1].commands_executed == 1
+        # The count goes up once the motion has returned: a state or two after the joints got there.
+        assert wait_for(lambda: states[-1].commands_executed == 1, 5), states[-1]
         ok, what = operations.send_estop(RIG, "gen3", cfg, "operator", reason="bench", timeout_s=10)
         assert ok, what
         assert wait_for(lambda: states[-1].estop, 5)
