@@ -20,7 +20,7 @@ from shared import keys, messages
 from shared.deployment import Port, manifests
 from shared.messages import ArmCommand, FeatureMap, Goal, Heartbeat, KeypointSet, LoopStatus, RgbdFrame, Track
 from shared.node import publish_frame
-from tests.conftest import wait_for
+from tests.conftest import wait_for, wait_queryable, wait_subscribed
 from tests.test_loop import Hub, Services, _frames, _keypoints, services  # noqa: F401 (a fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,7 +125,13 @@ class Rig:
         assert wait_for(lambda: self.hub.beat(self.service), 30), f"no heartbeat from {self.service}"
         if self.fake_worker is not None:
             assert wait_for(lambda: "fake" in self._dispatcher_workers(), 10), "the fake worker's token is not seen"
-        time.sleep(0.3)  # the service's subscriptions reach the hub's session
+        # The service's subscriptions and queryables have reached the hub's session.
+        ports = decoded_inputs(m)
+        subs = [fill(p.key, self.values) for p in ports if p.kind in ("", "subscribe")]
+        assert wait_subscribed(self.hub.bus.session, *subs), f"{self.service} did not subscribe to {subs}"
+        for p in ports:
+            if p.kind == "queryable":
+                assert wait_queryable(self.hub.bus.session, fill(p.key, self.values)), p
 
     def _dispatcher_workers(self) -> list:
         # The pool's workers as liveliness sees them (the dispatcher subscribes to the same tokens).
@@ -426,7 +432,8 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
             "max_iters": 4}, bus=hub.peer()))
     try:
         assert wait_for(lambda: up == set(out), 30), up
-        time.sleep(0.5)  # both trackers' subscriptions reach the hub
+        assert wait_subscribed(hub.bus.session, *[k for rig in out for k in (keys.keypoints(rig),
+                                                                             keys.rgbd(rig, cams[0]))])
         t0 = 7_000_000_000
         hub.bus.publish(keys.keypoints(live_rig), _keypoints(views, segs, t0, live_rig, per_instance=8))
         time.sleep(0.3)
@@ -500,7 +507,7 @@ def test_an_estop_sent_while_the_arm_starts_is_engaged_once_it_runs(services, tm
         services.start("arm", run_arm, ArmServiceConfig(rig="early", backend={"type": "sim", "wait_s": 60.0},
                                                         operator_socket=str(tmp_path / "arm.sock"), bus=hub.peer()))
         assert wait_for(lambda: hub.beat("arm"), 10), "no heartbeat from the arm"
-        time.sleep(0.3)  # its subscriptions reach the hub's session
+        assert wait_subscribed(hub.bus.session, keys.arm_estop("early", "gen3")), "the arm takes no e-stop yet"
         hub.bus.publish(keys.arm_estop("early", "gen3"), ArmCommand(rig="early", arm_id="gen3", seq=1,
                                                                     stamp_ns=time.time_ns(), source="test",
                                                                     kind="estop"))
