@@ -26,7 +26,7 @@ from shared.perception.masks import ImageMaskBackend
 from shared.perception.views import MaskResult
 from shared.pipeline.dispatch import Dispatcher, DispatcherConfig
 from shared.pipeline.extraction import PER_VIEW, ExtractionWorker, Extractor, ExtractorConfig
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "pool"
@@ -115,7 +115,10 @@ def pool_factory():
     def make(**kw):
         p = Pool(**kw)
         made.append(p)
-        time.sleep(0.3)  # the hub's subscriptions reach the dispatcher's session
+        # The hub's subscriptions reach the dispatcher's session, the dispatcher's the hub's.
+        assert wait_subscribed(p.buses[0].session, keys.features(RIG, "0"), keys.pool_stats(RIG, "features"),
+                               keys.errors(RIG, "dispatcher"))
+        assert wait_subscribed(p.hub.session, keys.rgbd(RIG, "0"))
         return p
 
     yield make
