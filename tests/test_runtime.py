@@ -14,7 +14,7 @@ import pytest
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.messages import Heartbeat, KeypointSet
+from shared.messages import ErrorReport, Heartbeat, KeypointSet
 from tests.conftest import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,6 +144,8 @@ def test_a_frame_set_sent_right_after_the_first_ok_heartbeat_is_fused(monkeypatc
 
     hub.subscribe(keys.heartbeat(RIG, "fusion"), on_beat, expected=Heartbeat)
     hub.subscribe(keys.keypoints(RIG), lambda k, m: got.append(m), expected=KeypointSet)
+    errors = []
+    hub.subscribe(keys.all_errors(RIG), lambda k, m: errors.append(m.message), expected=ErrorReport)
     stop = threading.Event()
     cfg = FusionServiceConfig(rig=RIG, per_instance=20, max_sets=1,
                               bus=BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]))
@@ -157,7 +159,8 @@ def test_a_frame_set_sent_right_after_the_first_ok_heartbeat_is_fused(monkeypatc
         for v, seg in zip(views, segs):
             publish_frame(hub, RIG, 1, stamp, v.camera_id, v.color, v.depth_m, v.intrinsics, v.world_to_camera,
                           seg=seg.astype(np.int32), labels=labels)
-        assert wait_for(lambda: got, 60), "the frame set sent at the first ok heartbeat was not fused"
+        assert wait_for(lambda: got or errors, 120), "the frame set sent at the first ok heartbeat was not fused"
+        assert got, f"the frame set was reported instead of fused: {errors}"
         assert got[0].stamp_ns == stamp and set(np.unique(got[0].instance)) == {1, 2, 3}
     finally:
         stop.set()
