@@ -16,7 +16,7 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.core.synth import SynthScene
 from shared.messages import ErrorReport, Heartbeat, InstanceMasks, KeypointSet, RgbdFrame
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, wait_for, wait_subscribed
 
 RIG = "inputs"
 # The synthetic scene's instances 1, 2, 3 travel under these producer ids: sparse, and one far beyond the
@@ -41,8 +41,9 @@ def service():
                               max_image_pixels=h * w, bus=peer)
     thread = threading.Thread(target=run_fusion, args=(cfg, stop), daemon=True)
     thread.start()
-    # Its subscriptions are declared before its heartbeats start, on the same link.
     assert wait_for(lambda: beats, 15), "fusion service did not come up"
+    # It beats while it starts, before it subscribes: its subscriptions are waited for themselves.
+    assert wait_subscribed(hub.session, keys.rgbd(RIG, views[0].camera_id), keys.masks(RIG, views[0].camera_id))
     yield dict(hub=hub, got=got, errors=errors, scene=scene, views=views, segs=segs, seq=itertools.count(1),
                thread=thread, last_stamp=[0])
     stop.set()

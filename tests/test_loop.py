@@ -22,7 +22,7 @@ from shared.deployment import load_deployment, unproduced_inputs
 from shared.messages import (ArmCommand, ArmState, ErrorReport, Goal, Heartbeat, KeypointSet, LoopStatus,
                              RgbdFrame, Track)
 from shared.node import publish_frame
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 SEC = 1_000_000_000
@@ -514,6 +514,9 @@ def test_fusion_goes_on_when_a_camera_restarts_its_counter(services, synth_scene
         services.start("fusion", run_fusion, FusionServiceConfig(rig="restart", cameras=[v.camera_id for v in views],
                                                                  per_instance=5, bus=hub.peer()))
         assert wait_for(lambda: hub.beat("fusion"), 15)
+        # It beats while it starts: the subscriptions its one-off frame sets need are waited for themselves.
+        assert wait_subscribed(hub.bus.session, keys.rgbd("restart", views[0].camera_id),
+                               keys.masks("restart", views[0].camera_id))
 
         def send(seq):
             stamp = time.time_ns()
@@ -547,6 +550,9 @@ def test_tracker_and_planner_report_malformed_input_and_keep_going(services, syn
                                                                     tracking={"max_iters": 2}, bus=hub.peer()))
         services.start("planner", run_planner, PlannerServiceConfig(rig=rig, bus=hub.peer()))
         assert wait_for(lambda: hub.beat("tracker") and hub.beat("planner"), 15)
+        # One-off puts follow: every key they go to has its subscriber first (a heartbeat may come before).
+        assert wait_subscribed(hub.bus.session, keys.keypoints(rig), keys.rgbd(rig, views[0].camera_id),
+                               keys.goal(rig), keys.tracks(rig), keys.arm_state(rig))
         put = hub.bus.session.put
         for key in (keys.keypoints(rig), keys.rgbd(rig, views[0].camera_id), keys.goal(rig), keys.tracks(rig),
                     keys.arm_state(rig)):

@@ -21,7 +21,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import Heartbeat, InstanceMasks, KeypointSet, RgbdFrame
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "shutdown"
@@ -122,6 +122,8 @@ def test_fusion_run_returns_soon_after_stop_mid_frame_set(synth_scene, caplog):
     try:
         worker.start()
         assert wait_for(lambda: beats, 15)
+        # A heartbeat may say `starting`, before the subscriptions: they are waited for themselves.
+        assert wait_subscribed(hub.session, keys.rgbd(RIG, views[0].camera_id), keys.masks(RIG, views[0].camera_id))
         with caplog.at_level(logging.INFO, logger="d3f.fusion"):
             for key, msg in _frame_set(views, segs):
                 hub.publish(key, msg)
@@ -152,6 +154,8 @@ def test_fusion_service_stops_mid_frame_set_on_sigterm(synth_scene):
                         "--set", f'bus.connect=["tcp/127.0.0.1:{port}"]', "--set", 'bus.listen=["tcp/127.0.0.1:0"]'])
     try:
         assert wait_for(lambda: beats, 60), service.output()
+        assert wait_subscribed(hub.session, keys.rgbd(RIG, views[0].camera_id),
+                               keys.masks(RIG, views[0].camera_id), timeout_s=60), service.output()
         for key, msg in _frame_set(views, segs):
             hub.publish(key, msg)
         assert wait_for(lambda: service.saw("frame set 1 (frames 1): fusing"), 20), service.output()
