@@ -570,10 +570,6 @@ def run(suite: str, quick: bool = False, reference: bool = False, data: str | No
         results["pipeline"] = bench_pipeline(quick, variants=variants)
     if suite in ("gpu", "all"):
         results["gpu"] = bench_gpu(quick)
-    if suite in ("contention", "all"):
-        from shared.bench_contention import bench_contention
-
-        results["contention"] = bench_contention(quick)
     return results
 
 
@@ -656,10 +652,6 @@ def print_results(results: dict) -> None:
         print_pipeline(results["pipeline"])
     if results.get("gpu"):
         print_gpu(results["gpu"])
-    if results.get("contention"):
-        from shared.bench_contention import print_contention
-
-        print_contention(results["contention"])
     tr = results.get("tracking")
     if tr:
         print(f"\ntracking: {tr['instances']} instances × {tr['keypoints'] // tr['instances']} keypoints, "

@@ -445,14 +445,18 @@ def main(argv: list[str] | None = None) -> int:
                       f"{m['gnn_final_error_m'] * 1000:.1f} / {m['constant_final_error_m'] * 1000:.1f} / "
                       f"{m['rigid_final_error_m'] * 1000:.1f} mm)")
         elif args.command == "bench":
-            from shared import bench
+            from shared import bench, bench_contention
 
             results = bench.run(args.suite, quick=args.quick, reference=args.reference, data=args.data,
                                 variants=args.variants.split(",") if args.variants else None)
+            if args.suite in ("contention", "all"):  # its own module: it builds on bench's pipeline probe
+                results["contention"] = bench_contention.bench_contention(args.quick)
             if args.json:
                 print(json.dumps(results, indent=1))
             else:
                 bench.print_results(results)
+                if "contention" in results:
+                    bench_contention.print_contention(results["contention"])
     except (DatasetError, ValueError, OSError, RuntimeError) as exc:  # OSError: e.g. an --out that cannot be written
         print(f"d3f {args.command}: error: {exc}", file=sys.stderr)
         return 2
