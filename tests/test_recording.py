@@ -14,12 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from shared import keys
 from shared.bus import Bus
 from shared.codec import decode, encode
 from shared.config import BusConfig
-from shared.messages import Heartbeat, KeypointSet, RgbdFrame
+from shared.messages import ErrorReport, Heartbeat, KeypointSet, RgbdFrame
 from shared.recording.mcapio import (RecordingError, RecordingWriter, WriterConfig, is_complete, read_chunk,
                                      read_file, read_recording, recording_files, retarget)
 from shared.recording.recorder import Recorder
@@ -271,6 +272,17 @@ def test_retarget_keeps_arrays_bit_for_bit():
     assert g.rig == "b" and g.seq == 3 and np.array_equal(g.color, f.color) and encode(g) == retarget(encode(f), "b")
 
 
+class Lossless:
+    """A publisher for one-off frame sets: puts that block rather than drop when the link is busy (a camera's
+    stream may drop frames, a test's three sets may not)."""
+
+    def __init__(self, bus: Bus):
+        self.session = bus.session
+
+    def publish(self, key: str, msg) -> None:
+        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def small(views, segs, f: int = 4):
     """Every f-th pixel of each view (intrinsics scaled to match: pixel i' is old pixel f·i')."""
     from shared.core.fusion import View
@@ -296,14 +308,17 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
     writer = RecordingWriter(tmp_path / "live.mcap", WriterConfig(flush_period_s=0.2, fsync=False))
     rec = None
     outputs = {RIG: [], "again": []}
+    errors: list = []
     for rig in outputs:
         hub_bus.subscribe(keys.keypoints(rig), lambda k, m, rig=rig: outputs[rig].append(m), expected=KeypointSet)
+        hub_bus.subscribe(keys.all_errors(rig), lambda k, m: errors.append((m.rig, m.message)), expected=ErrorReport)
     stop = threading.Event()
     fusions = [threading.Thread(target=run_fusion, args=(FusionServiceConfig(rig=rig, per_instance=10, bus=peer), stop),
                                 daemon=True) for rig in outputs]
     for t in fusions:
         t.start()
     pub = Bus(peer, RIG, "camera")
+    player = Bus(peer, "again", "replay")  # joins the mesh now, long before it replays
     try:
         # The camera's session has its links to the fusions and the live fusion's subscriptions (nothing else
         # subscribes to its frames yet); then the recorder's, seen on a key only the recorder takes. The
@@ -318,13 +333,12 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         for k in range(3):
             for v, seg in zip(views, segs):
                 depth = np.where(rng.random(v.depth_m.shape) < 0.02, 0, v.depth_m).astype(np.float32)
-                publish_frame(pub, RIG, k + 1, 5_000_000_000 + k * 1_000_000_000, v.camera_id, v.color, depth, v.intrinsics,
+                publish_frame(Lossless(pub), RIG, k + 1, 5_000_000_000 + k * 1_000_000_000, v.camera_id, v.color, depth, v.intrinsics,
                               v.world_to_camera, seg)
-            assert wait_for(lambda: len(outputs[RIG]) == k + 1, 60, 0.05), f"no keypoints for set {k + 1}"
+            assert wait_for(lambda: len(outputs[RIG]) == k + 1, 60, 0.05), (f"no keypoints for set {k + 1}", errors)
         assert wait_for(lambda: rec.stats.written >= 3 * 8 + 3, 10)
         rec.close()
         inputs = [keys.all_rgbd(RIG), keys.all_masks(RIG)]
-        player = Bus(peer, "again", "replay")
         assert wait_meshed(player.session, hub_bus.session)
         assert wait_subscribed(player.session, keys.rgbd("again", views[0].camera_id),
                                keys.masks("again", views[0].camera_id))
@@ -332,16 +346,20 @@ def test_replay_feeds_fusion_the_same_outputs_as_live(tmp_path, hub, synth_scene
         def next_set(n, frame):  # step mode: the next set once the previous one came out
             return wait_for(lambda: len(outputs["again"]) == n - 1, 60, 0.05)
 
-        st = replay(select(tmp_path / "live.mcap", inputs), lambda k, p: player.session.put(k, p), step=next_set,
+        # Each set goes out at once: the puts block rather than drop when the link is busy (a replay in step
+        # mode sends every sample of the set it steps to).
+        st = replay(select(tmp_path / "live.mcap", inputs),
+                    lambda k, p: player.session.put(k, p, congestion_control=zenoh.CongestionControl.BLOCK),
+                    step=next_set,
                     rig="again")
-        assert st.steps == 3 and st.published == 24
-        assert wait_for(lambda: len(outputs["again"]) == 3, 60, 0.05)
-        player.close()
+        assert st.steps == 3 and st.published == 24, (st, errors)
+        assert wait_for(lambda: len(outputs["again"]) == 3, 60, 0.05), errors
     finally:
         stop.set()
         for t in fusions:
             t.join(10)
         pub.close()
+        player.close()
         torch.set_num_threads(threads)
     recorded_live = [decode(s.payload) for s in read_recording(tmp_path / "live.mcap") if s.type == "keypoint_set"]
     assert [m.seq for m in recorded_live] == [1, 2, 3]

@@ -449,8 +449,10 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
         assert wait_for(lambda: rec.stats.written >= 1 + 3 * len(views) + 3, 10), rec.stats
         rec.close()
 
-        def put(key, payload):
-            hub.bus.session.put(key, payload)
+        def put(key, payload):  # blocks rather than drops when the link is busy: each sample goes out once
+            import zenoh
+
+            hub.bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             if "/keypoints" in key:
                 time.sleep(0.3)  # as live: the reference before the frames
 
