@@ -109,12 +109,12 @@ def test_learned_push_plugs_into_the_planner():
 @pytest.mark.slow
 def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episodes(tmp_path):
     """A few simulated pushes, a tiny GNN, a short training: its rollouts on held-out episodes must already
-    be much closer to the simulated keypoints than leaving every keypoint where it was (measured with 250
-    steps: 0.35–0.36 of the baseline's error over three training seeds, mean over the steps; 0.24 at the
-    end; 500 steps gave the same)."""
+    be much closer to the simulated keypoints than leaving every keypoint where it was (measured with three
+    training episodes and 250 steps: 0.39 of the baseline's error over three training seeds, mean over the
+    steps; 0.25–0.26 at the end; five episodes and 500 steps gave 0.35 and 0.24)."""
     from shared.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
 
-    train_rec = simulate_pushes("push", 5, seed=0, pushes_per_episode=2, progress=False)
+    train_rec = simulate_pushes("push", 3, seed=0, pushes_per_episode=2, progress=False)
     test_rec = simulate_pushes("push", 2, seed=502, pushes_per_episode=2, progress=False)  # objects in reach
     assert len(train_rec) >= 4 and len(test_rec) >= 2
     moved = [np.linalg.norm(r.points[-1] - r.points[0], axis=1).max() for r in train_rec]
