@@ -80,27 +80,8 @@ def test_bad_configurations_are_refused():
 # 0.15 vs 0.07. The bars below leave margin for another machine's floating point.
 @pytest.fixture(scope="module")
 def short_episodes():
-    # Both methods of a task start from the same rendered frame set, and the keypoint search on it (the
-    # costliest step of an episode, and the same for both: the methods differ in the goal-side descriptors)
-    # runs once: a frame set whose every input is identical to one already searched gets its keypoints.
-    import copy
-    import hashlib
-
-    real, found = evaluation._Perception.keypoints, {}
-
-    def keypoints(self, fr, labels=None):
-        h = hashlib.blake2b(repr((self.cfg, self.layer, labels, fr.num_labels)).encode())
-        for a in [x for v in fr.views for x in (v.color, v.depth_m, v.intrinsics, v.world_to_camera)] + list(fr.masks):
-            h.update(np.ascontiguousarray(a).tobytes())
-        key = h.hexdigest()
-        if key not in found:
-            found[key] = real(self, fr, labels)
-        return copy.deepcopy(found[key])
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(evaluation._Perception, "keypoints", keypoints)
-        return {(task, m): evaluation.run_episode(task, seed, "same", m, evaluation.EvalConfig(max_actions=n))
-                for task, seed, n in (("rearrange", 11, 5), ("push", 3, 3)) for m in evaluation.METHODS}
+    return {(task, m): evaluation.run_episode(task, seed, "same", m, evaluation.EvalConfig(max_actions=n))
+            for task, seed, n in (("rearrange", 11, 5), ("push", 3, 3)) for m in evaluation.METHODS}
 
 
 @pytest.mark.slow
