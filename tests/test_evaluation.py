@@ -80,8 +80,17 @@ def test_bad_configurations_are_refused():
 # 0.15 vs 0.07. The bars below leave margin for another machine's floating point.
 @pytest.fixture(scope="module")
 def short_episodes():
-    return {(task, m): evaluation.run_episode(task, seed, "same", m, evaluation.EvalConfig(max_actions=n))
-            for task, seed, n in (("rearrange", 11, 5), ("push", 3, 3)) for m in evaluation.METHODS}
+    # The push episodes run in a second process while this one runs the rearrange episodes: each episode is
+    # one process's work, and the machine has two cores.
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        push = {m: pool.apply_async(evaluation.run_episode, ("push", 3, "same", m, evaluation.EvalConfig(max_actions=3)))
+                for m in evaluation.METHODS}
+        out = {("rearrange", m): evaluation.run_episode("rearrange", 11, "same", m, evaluation.EvalConfig(max_actions=5))
+               for m in evaluation.METHODS}
+        out.update({("push", m): r.get(timeout=600) for m, r in push.items()})
+    return out
 
 
 @pytest.mark.slow
