@@ -75,9 +75,10 @@ def test_bad_configurations_are_refused():
 
 
 # The closed loop on short episodes, with the defaults (DAISY features, geometry masks, goal camera refined,
-# registration, tracking). Measured here: rearrange seed 11 (a box and a fork) ends at IoU 0.86 after 2
-# actions (2d 0.79), push seed 3 (a shoe) at 0.92 after 2 (2d 0.92); Eq. 9 within 20 px 0.64 vs 0.46 and
-# 0.15 vs 0.07. The bars below leave margin for another machine's floating point.
+# registration, tracking). Measured here (keypoints from the surface path): rearrange seed 11 (a box and a
+# fork) ends at IoU 0.86 after 2 actions (2d the same), push seed 3 (a shoe) at 0.97 after 1 (2d the same);
+# Eq. 9 within 20 px 0.62 vs 0.46 and 0.15 vs 0.08. The bars below leave margin for another machine's
+# floating point.
 @pytest.fixture(scope="module")
 def short_episodes():
     # The push episodes run in a second process while this one runs the rearrange episodes: each episode is
