@@ -75,32 +75,23 @@ def test_bad_configurations_are_refused():
 
 
 # The closed loop on short episodes, with the defaults (DAISY features, geometry masks, goal camera refined,
-# registration, tracking). Measured here: rearrange seed 11 (a box and a fork) ends at IoU 0.86 after 2
-# actions (2d 0.79), push seed 3 (a shoe) at 0.92 after 2 (2d 0.92); Eq. 9 within 20 px 0.64 vs 0.46 and
-# 0.15 vs 0.07. The bars below leave margin for another machine's floating point.
+# registration, tracking). Measured here (keypoints from the surface path): rearrange seed 11 (a box and a
+# fork) ends at IoU 0.86 after 2 actions (2d the same), push seed 3 (a shoe) at 0.97 after 1 (2d the same);
+# Eq. 9 within 20 px 0.62 vs 0.46 and 0.15 vs 0.08. The bars below leave margin for another machine's
+# floating point.
 @pytest.fixture(scope="module")
 def short_episodes():
-    # Both methods of a task start from the same rendered frame set, and the keypoint search on it (the
-    # costliest step of an episode, and the same for both: the methods differ in the goal-side descriptors)
-    # runs once: a frame set whose every input is identical to one already searched gets its keypoints.
-    import copy
-    import hashlib
+    # The push episodes run in a second process while this one runs the rearrange episodes: each episode is
+    # one process's work, and the machine has two cores.
+    import multiprocessing
 
-    real, found = evaluation._Perception.keypoints, {}
-
-    def keypoints(self, fr, labels=None):
-        h = hashlib.blake2b(repr((self.cfg, self.layer, labels, fr.num_labels)).encode())
-        for a in [x for v in fr.views for x in (v.color, v.depth_m, v.intrinsics, v.world_to_camera)] + list(fr.masks):
-            h.update(np.ascontiguousarray(a).tobytes())
-        key = h.hexdigest()
-        if key not in found:
-            found[key] = real(self, fr, labels)
-        return copy.deepcopy(found[key])
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(evaluation._Perception, "keypoints", keypoints)
-        return {(task, m): evaluation.run_episode(task, seed, "same", m, evaluation.EvalConfig(max_actions=n))
-                for task, seed, n in (("rearrange", 11, 5), ("push", 3, 3)) for m in evaluation.METHODS}
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        push = {m: pool.apply_async(evaluation.run_episode, ("push", 3, "same", m, evaluation.EvalConfig(max_actions=3)))
+                for m in evaluation.METHODS}
+        out = {("rearrange", m): evaluation.run_episode("rearrange", 11, "same", m, evaluation.EvalConfig(max_actions=5))
+               for m in evaluation.METHODS}
+        out.update({("push", m): r.get(timeout=600) for m, r in push.items()})
+    return out
 
 
 @pytest.mark.slow
