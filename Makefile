@@ -25,8 +25,11 @@ demo: $(STAMP)
 demo-local: $(STAMP)
 	.venv/bin/d3f demo --out $(OUT)
 
+# Two workers, one test file each at a time: most tests wait on service processes or sockets, so two files
+# share the two cores of a small machine well (TEST_WORKERS=0 runs them one after another).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 bench: $(STAMP)
 	.venv/bin/d3f bench all

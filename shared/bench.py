@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from shared.core.constants import DEFAULT_MU_M
 from shared.core.fusion import DescriptorField, View
 
 log = logging.getLogger(__name__)
@@ -62,7 +63,7 @@ def measure(fn, repeats: int = 3):
 
 # -- the original's way of evaluating features ---------------------------------------------------------------
 def baseline_fused_features(points: torch.Tensor, views: list[View], feats_chw: list[torch.Tensor],
-                            mu: float = 0.02, delta: float = 1e-6):
+                            mu: float = DEFAULT_MU_M, delta: float = 1e-6):
     """Eq. 3–7 as the original evaluates them: per view, `grid_sample` on u/(W−1)·2−1 with align_corners=True
     and zero padding (depth nearest, so a view counts where the rounded pixel is in the image; a (1, C, h, w)
     fp32 map bilinear), every view's (N, C) result stacked before the weighted sum. Points (N, 3) world

@@ -8,7 +8,7 @@ import logging
 import sys
 
 from shared import operations
-from shared.core.fusion import DEFAULT_MU_M
+from shared.core.constants import DEFAULT_MU_M
 from shared.deployment import manifests
 
 

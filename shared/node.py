@@ -13,12 +13,11 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig, load
-from shared.messages import Heartbeat, InstanceMasks, RgbdFrame
+from shared.messages import Heartbeat
+from shared.pipeline.frameset import camera_messages
 
 log = logging.getLogger(__name__)
 
@@ -248,19 +247,12 @@ def stop_on_signals() -> threading.Event:
 def publish_frame(bus: Bus, rig: str, seq: int, stamp_ns: int, camera_id: str, color, depth_m, intrinsics,
                   world_to_camera, seg=None, labels: dict | None = None) -> None:
     """One camera's RgbdFrame and, for simulated sources with ground truth, its segmentation as
-    InstanceMasks labelled sim-oracle (labels: instance id → name)."""
-    bus.publish(keys.rgbd(rig, camera_id),
-                RgbdFrame(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, color=color,
-                          depth=np.asarray(depth_m, dtype=np.float32), intrinsics=intrinsics,
-                          world_to_camera=world_to_camera))
-    if seg is None:
-        return
-    ids = np.unique(seg[seg > 0]).astype(np.int32)
-    bus.publish(keys.masks(rig, camera_id),
-                InstanceMasks(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, frame_seq=seq,
-                              backend="sim-oracle", labels=[(labels or {}).get(int(i), f"instance_{i}") for i in ids],
-                              label_map=np.asarray(seg, dtype=np.int32), scores=np.ones(len(ids), np.float32),
-                              instance_ids=ids))
+    InstanceMasks labelled sim-oracle (labels: instance id → name); see `camera_messages`."""
+    frame, masks = camera_messages(rig, seq, stamp_ns, camera_id, color, depth_m, intrinsics, world_to_camera,
+                                   seg, labels)
+    bus.publish(keys.rgbd(rig, camera_id), frame)
+    if masks is not None:
+        bus.publish(keys.masks(rig, camera_id), masks)
 
 
 def _exit_now(code: int) -> None:

@@ -226,10 +226,17 @@ class ScriptedIO:
         return ArmState(rig="p", stamp_ns=time.time_ns(), mode="ready", commands_executed=self.executed,
                         joint_positions=np.zeros(7), joint_velocities=np.zeros(7), tcp_pose=np.eye(4))
 
+    def now_ns(self):
+        return time.time_ns()
+
+    def sleep(self, seconds):
+        pass  # nothing here moves by itself
+
     def send(self, cmd):
         self.sent.append(cmd)
         if self.refuse and self.refuse in cmd.source:
-            self.errors.append(ErrorReport(rig="p", source="arm", message=f"{cmd.kind} refused: outside the box"))
+            self.errors.append(ErrorReport(rig="p", source="arm", stamp_ns=time.time_ns(),
+                                           message=f"{cmd.kind} refused: outside the box"))
             return
         if cmd.kind != "gripper":
             self.executed += 1
@@ -243,7 +250,7 @@ class ScriptedIO:
         return None  # no cameras here: the goal camera is used as given
 
     def arm_errors_since(self, stamp_ns):
-        return list(self.errors)
+        return [e for e in self.errors if e.stamp_ns >= stamp_ns]
 
     def track_after(self, stamp_ns, timeout_s):
         if self.moved:
@@ -343,7 +350,7 @@ def test_planner_loop_sends_each_action_as_arm_commands_and_replans_from_fresh_t
     loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=2, settle_s=0.0, gripper_wait_s=0.01), io)
     seen = []
 
-    def plan(points, instance, cost, q):
+    def plan(points, instance, cost, q, push_only=()):
         seen.append(io._track.seq)
         assert cost.num_points == len(points)  # the Eq. 10 cost over the track's keypoints
         return make_plan(loop.planner)
@@ -374,6 +381,9 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
                                 transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
                                 feats=np.concatenate([track.feats] * 2), source_instance_ids=np.array([5, 7], np.int32))
+    label_map = np.full((48, 64), 5, np.int32)
+    label_map[:, 32:] = 7
+    goal = dataclasses.replace(goal, label_map=label_map)
 
     def ten_px_off(self, tr):
         uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0] + [10.0, 0.0]
@@ -384,7 +394,7 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=4, settle_s=0.0, gripper_wait_s=0.01), io)
     weights = []
 
-    def plan(points, instance, cost, q):
+    def plan(points, instance, cost, q, push_only=()):
         weights.append((cost.weights[instance == 1].max(), cost.weights[instance == 2].min()))
         return make_plan(loop.planner)  # always instance 1
 
@@ -393,19 +403,26 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     assert final.state == "limit"
     assert weights[:2] == [(1.0, 1.0), (1.0, 1.0)]  # one correction that did not help: still counted
     assert all(w == (0.0, 1.0) for w in weights[2:]) and len(weights) == 5, weights
-    assert loop.set_aside == {5}  # by the producers' id, which survives the tracker's re-initialisations
+    assert loop.set_aside == {5}  # by its goal id (here the producers' id), which survives re-initialisations
 
 
-def test_planner_loop_ends_failed_when_the_arm_refuses():
+def test_planner_loop_looks_again_after_a_refused_action_and_ends_failed_when_refusals_go_on():
+    """The arm refuses one command of every action: each time the loop sends the arm home, reports it and
+    plans again from a fresh look; after max_failed_actions refusals in a row it ends `failed`."""
     from shared.pipeline.planner import ClosedLoop, PlannerServiceConfig
 
     track, goal, grasp, place, make_plan = _plan_and_inputs()
     io = ScriptedIO(track, goal, refuse="descend_place")
-    loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=3, settle_s=0.0, gripper_wait_s=0.01), io)
-    loop.planner.plan = lambda *a: make_plan(loop.planner)
+    loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=5, max_failed_actions=2, settle_s=0.0,
+                                           gripper_wait_s=0.01), io)
+    loop.planner.plan = lambda *a, **kw: make_plan(loop.planner)
     final = loop.run()
     assert final.state == "failed" and "descend_place" in final.reason and "refused" in final.reason
-    assert final.actions_executed == 0 and io.sent[-1].kind == "joint_position"  # back home after it
+    assert final.actions_executed == 1 and len(io.plans) == 2  # one refused attempt counted, the second ended it
+    homes = [i for i, c in enumerate(io.sent) if c.kind == "joint_position"]
+    refused = [i for i, c in enumerate(io.sent) if "descend_place" in c.source]
+    assert len(refused) == 2 and all(any(h > r for h in homes) for r in refused)  # home after each refusal
+    assert sum("not carried out" in m for m in io.reported) == 1  # the first: reported, then looked again
 
 
 # -- services over Zenoh -------------------------------------------------------------------------------------

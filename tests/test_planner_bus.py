@@ -83,7 +83,7 @@ def planner(services, monkeypatch):  # noqa: F811 (the fixture imported above)
     hub = Hub(RIG)
     world = ArmAndScene(hub, track)
     try:
-        cfg = PlannerServiceConfig(rig=RIG, max_actions=1, settle_s=0.0, gripper_wait_s=0.01,
+        cfg = PlannerServiceConfig(rig=RIG, max_actions=1, max_failed_actions=1, settle_s=0.0, gripper_wait_s=0.01,
                                    refine_goal_camera=False, motion_timeout_s=20.0, track_timeout_s=20.0,
                                    bus=hub.peer())
         services.start("planner", run_planner, cfg)
@@ -136,6 +136,7 @@ def test_the_planner_service_turns_a_goal_and_tracks_into_arm_commands_over_the_
 
 
 def test_an_arm_refusal_ends_the_episode_failed_and_the_arm_goes_home(planner):
+    """With max_failed_actions 1, the first refused command ends the episode."""
     hub, world, goal, grasp, place = planner
     statuses = hub.record(keys.loop_status(RIG), LoopStatus, history=True)
     world.refuse = "descend_place"

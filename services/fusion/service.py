@@ -13,14 +13,12 @@ import logging
 import threading
 import time
 
-import numpy as np
-
 from shared import keys
 from shared.bus import Bus
 from shared.core.fusion import Cancelled
-from shared.messages import FeatureMap, InstanceMasks, KeypointSet, RgbdFrame
+from shared.messages import FeatureMap, InstanceMasks, RgbdFrame
 from shared.node import Node, service_main
-from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig, assembly_parts, oversized
+from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig, assembly_parts, keypoint_message, oversized
 from shared.pipeline.frameset import FrameSetAssembler
 
 log = logging.getLogger("d3f.fusion")
@@ -96,10 +94,7 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
             done_ns = time.time_ns()
             timing = {"complete_ns": complete_ns, "start_ns": start_ns, "done_ns": done_ns, "publish_ns": time.time_ns()}
             bus.publish(keys.keypoints(cfg.rig),
-                        KeypointSet(rig=cfg.rig, seq=seq, stamp_ns=stamp, labels=fused.labels,
-                                    points=res.points.astype(np.float32), instance=res.instance.astype(np.int32),
-                                    feats=None if res.feats is None else res.feats.astype(np.float32),
-                                    instance_ids=fused.instance_ids),
+                        keypoint_message(cfg.rig, seq, stamp, fused),
                         attachment=json.dumps(timing).encode())
             done += 1
             log.info("%s: %d keypoints in %.2f s", name, len(res.points), time.perf_counter() - t0)

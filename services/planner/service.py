@@ -23,8 +23,9 @@ log = logging.getLogger("d3f.planner")
 class BusLoopIO:
     """The loop's view of the bus (shared.pipeline.planner.LoopIO)."""
 
-    def __init__(self, node: Node, cfg: PlannerServiceConfig):
+    def __init__(self, node: Node, cfg: PlannerServiceConfig, stop: threading.Event | None = None):
         self.node, self.cfg = node, cfg
+        self._stop = stop or threading.Event()
         self._cond = threading.Condition()
         self._goal: Goal | None = None
         self._track: Track | None = None
@@ -64,6 +65,12 @@ class BusLoopIO:
             self._errors.append((time.time_ns(), msg))
 
     # -- LoopIO ----------------------------------------------------------------------------------------------
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def sleep(self, seconds: float) -> None:
+        self._stop.wait(seconds)
+
     def send(self, cmd: ArmCommand) -> None:
         self.node.bus.publish(keys.arm_command(self.cfg.rig, self.cfg.arm_id), cmd)
 
@@ -122,7 +129,7 @@ class BusLoopIO:
 def run(cfg: PlannerServiceConfig, stop: threading.Event, bus: Bus | None = None) -> list[LoopStatus]:
     """Run episodes until `stop`; returns the final LoopStatus of each."""
     node = Node("planner", cfg.rig, cfg.bus, bus=bus)
-    io = BusLoopIO(node, cfg)
+    io = BusLoopIO(node, cfg, stop)
     node.ready()
     outcomes = []
     last_goal = None

@@ -15,7 +15,7 @@ import numpy as np
 from shared.node import Node, publish_frame, service_main
 from shared import keys
 from shared.bus import Bus
-from shared.messages import ArmCommand, ArmState, EpisodeOutcome, Goal, LoopStatus
+from shared.messages import ArmCommand, ArmState, EpisodeOutcome, LoopStatus
 from shared.robot.description import TCP_LINK
 from shared.sim.service_config import SimServiceConfig
 
@@ -23,7 +23,7 @@ log = logging.getLogger("d3f.sim")
 
 
 def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
-    from shared.sim.episode import build_episode_worlds
+    from shared.sim.episode import build_episode_worlds, goal_message
     from shared.sim.firmware import FirmwareRefusal
     from shared.sim.world import SimConfig
 
@@ -85,12 +85,8 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
     node.subscribe(keys.joint_target(cfg.rig, cfg.arm_id), on_target, expected=ArmCommand)
     node.subscribe(keys.loop_status(cfg.rig), on_loop, expected=LoopStatus, history=True)
     node.ready()
-    labels = [o.category for o in world.objects]
     names = {o.instance: o.category for o in world.objects}
-    bus.publish_latched(keys.goal(cfg.rig), Goal(rig=cfg.rig, seq=0, stamp_ns=time.time_ns(), camera_id="reference",
-                                                 labels=labels, image=goal.image, intrinsics=goal.approx_intrinsics,
-                                                 world_to_camera=goal.approx_world_to_camera,
-                                                 label_map=np.asarray(goal.seg, np.int32)))
+    bus.publish_latched(keys.goal(cfg.rig), goal_message(cfg.rig, world, goal, time.time_ns()))
     publish_outcome(iou_start)
     period = world.cfg.control_period_s
     halt = threading.Event()  # physics ends with the service, or when its frames are all out

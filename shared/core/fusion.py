@@ -37,8 +37,7 @@ import torch.nn.functional as F
 # without a copy and only reads them (into its table), so torch's warning about non-writable arrays is noise.
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
 
-DEFAULT_MU_M = 0.02
-DEFAULT_DELTA = 1e-6
+from shared.core.constants import DEFAULT_DELTA, DEFAULT_MU_M  # noqa: F401 (re-exported)
 
 
 class Cancelled(Exception):

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from shared.core.constants import DEFAULT_MU_M
 from shared.core.fusion import DescriptorField, View
 
 LOSSES = ("norm", "huber", "cauchy", "squared")
@@ -614,7 +615,7 @@ class OriginalField:
     (K, N, C) samples kept before the weighted sum; invalid points get distance 1e3 and zero features.
     """
 
-    def __init__(self, views: Sequence[View], feats_hwc, mu: float = 0.02):
+    def __init__(self, views: Sequence[View], feats_hwc, mu: float = DEFAULT_MU_M):
         self.mu = mu
         self.depth = torch.from_numpy(np.stack([v.depth_m for v in views]).astype(np.float32))
         self.pose = torch.from_numpy(np.stack([v.world_to_camera[:3] for v in views]).astype(np.float32))

@@ -11,6 +11,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from shared.messages import InstanceMasks, RgbdFrame
+
 
 @dataclass
 class _Pending:
@@ -117,3 +121,21 @@ class FrameSetAssembler:
         with self._lock:
             out, self._incomplete = self._incomplete, []
             return out
+
+
+def camera_messages(rig: str, seq: int, stamp_ns: int, camera_id: str, color, depth_m, intrinsics, world_to_camera,
+                    seg=None, labels: dict | None = None) -> tuple[RgbdFrame, InstanceMasks | None]:
+    """What a camera publishes for one capture: its RgbdFrame (colour (H, W, 3) uint8, depth (H, W) metres,
+    intrinsics (3, 3), world→camera (4, 4)) and, for a simulated camera with ground truth, `seg` (H, W) as
+    InstanceMasks labelled sim-oracle (labels: instance id → name), else None."""
+    frame = RgbdFrame(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, color=color,
+                      depth=np.asarray(depth_m, dtype=np.float32), intrinsics=intrinsics,
+                      world_to_camera=world_to_camera)
+    if seg is None:
+        return frame, None
+    ids = np.unique(seg[seg > 0]).astype(np.int32)
+    masks = InstanceMasks(rig=rig, seq=seq, stamp_ns=stamp_ns, camera_id=camera_id, frame_seq=seq,
+                          backend="sim-oracle", labels=[(labels or {}).get(int(i), f"instance_{i}") for i in ids],
+                          label_map=np.asarray(seg, dtype=np.int32), scores=np.ones(len(ids), np.float32),
+                          instance_ids=ids)
+    return frame, masks

@@ -14,9 +14,10 @@ import numpy as np
 import torch
 
 from shared.config import BusConfig
+from shared.core.constants import DEFAULT_MU_M
 from shared.core.fusion import DescriptorField, View, labels_to_probs
 from shared.core.keypoints import KeypointResult, extract_keypoints, extract_keypoints_box
-from shared.messages import FeatureMap, InstanceMasks, RgbdFrame
+from shared.messages import FeatureMap, InstanceMasks, KeypointSet, RgbdFrame
 from shared.pipeline.extraction import PER_VIEW
 
 log = logging.getLogger("d3f.fusion")
@@ -29,7 +30,7 @@ class FusionServiceConfig:
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     bounds: list = dataclasses.field(default_factory=lambda: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2])  # world m
     per_instance: int = 100
-    mu: float = 0.02
+    mu: float = DEFAULT_MU_M
     device: str = "cpu"
     # Where instance masks come from: "bus" (InstanceMasks messages: extraction workers or the sim), or a
     # mask backend computed here from the frames, e.g. {"type": "geometry"}.
@@ -276,6 +277,16 @@ class FrameSetFuser:
         res = extract(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
                       feature_layer=layer, keep_accepted=keep_accepted, profile=profile)
         return FusedSet(res, labels, ids)
+
+
+def keypoint_message(rig: str, seq: int, stamp_ns: int, fused: FusedSet) -> KeypointSet:
+    """The KeypointSet fusion publishes for a frame set captured at stamp_ns (ns): points (N, 3) world m,
+    instance (N,) 1..M, feats (N, C), the instances' labels and producer ids."""
+    res = fused.keypoints
+    return KeypointSet(rig=rig, seq=seq, stamp_ns=int(stamp_ns), labels=fused.labels,
+                       points=res.points.astype(np.float32), instance=res.instance.astype(np.int32),
+                       feats=None if res.feats is None else res.feats.astype(np.float32),
+                       instance_ids=fused.instance_ids)
 
 
 def fuse_frame_set(cfg: FusionServiceConfig, entry: dict) -> FusedSet:

@@ -28,6 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from shared.config import BusConfig
+from shared.core.constants import DEFAULT_MU_M
 from shared.messages import ArmCommand, ArmState, ErrorReport, Goal, LoopStatus, Plan, RgbdFrame, Track
 from shared.robot import description as gen3
 
@@ -58,11 +59,17 @@ class PlannerServiceConfig:
     refine_goal_camera: bool = True
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     frames_timeout_s: float = 10.0
-    mu: float = 0.02  # truncation (m) of the field the refinement reads the table's colour from (as fusion's)
+    mu: float = DEFAULT_MU_M  # truncation (m) of the field the refinement reads the table's colour from (as fusion's)
     # An instance that is already near its goal (RMS below correction_px) and whose corrections do not lower
     # its error by a fifth set_aside_after times is left where it is (its error no longer counts); 0: never.
     set_aside_after: int = 2
     correction_px: float = 30.0
+    # Picks of an instance that do not move it (its tracked centroid moves less than a third of what the plan
+    # meant) before it is pushed instead; pushes of it that keep failing as often: it is set aside.
+    grasp_retries: int = 2
+    # Actions the arm refused or interrupted in a row (each followed by a return home and a fresh look) before
+    # the loop ends `failed`; an e-stop, a fault or a motion timeout ends it at once.
+    max_failed_actions: int = 3
     # The calibrated arm mount (as the arm service's): plans are checked and sent in its base frame.
     base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
     base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
@@ -101,6 +108,8 @@ class PlannerServiceConfig:
             raise ValueError(f"feature_weight must be ≥ 0, got {self.feature_weight}")
         if self.set_aside_after < 0 or self.correction_px <= 0:
             raise ValueError("set_aside_after must be ≥ 0 and correction_px > 0")
+        if self.grasp_retries < 1 or self.max_failed_actions < 1:
+            raise ValueError("grasp_retries and max_failed_actions must be ≥ 1")
         if self.refine_goal_camera and not self.cameras:
             raise ValueError("refine_goal_camera needs the rig's `cameras`")
 
@@ -112,6 +121,10 @@ class PlannerServiceConfig:
 
 class LoopIO(Protocol):
     """What the loop needs from the world (the service implements it over the bus)."""
+
+    def now_ns(self) -> int: ...  # the clock every stamp of the loop is on (ns since the epoch)
+
+    def sleep(self, seconds: float) -> None: ...  # let the world go on (the bus: wait; a simulator: step it)
 
     def send(self, cmd: ArmCommand) -> None: ...
 
@@ -137,7 +150,12 @@ class LoopStopped(Exception):
 
 
 class ActionFailed(Exception):
-    """The arm did not carry out a command of an action (refused, e-stop, timeout)."""
+    """The arm did not carry out a command of an action. `retry`: it refused or interrupted the command (the
+    loop goes home and looks again); otherwise (an e-stop, a fault, a timeout) the loop ends."""
+
+    def __init__(self, message: str, retry: bool = False):
+        super().__init__(message)
+        self.retry = retry
 
 
 @dataclasses.dataclass
@@ -171,6 +189,7 @@ class GoalModel:
             self.feats = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
         is_dino = isinstance(cfg.features, dict) and cfg.features.get("type") == "dinov2"
         self.s = cfg.s if cfg.s > 0 else (0.5 if is_dino else 30.0)
+        self._assoc_key, self._assoc = None, {}
 
     def refine_camera(self, frames: list[RgbdFrame], mu: float, object_xy: np.ndarray | None):
         """Correct the goal camera against the static scene of one frame set (its table, away from the goal's
@@ -189,30 +208,79 @@ class GoalModel:
             self.intrinsics, self.world_to_camera = ref.intrinsics, ref.world_to_camera
         return ref
 
-    def cost(self, track: Track):
-        """The Eq. 10 cost over the track's keypoints (ReprojectionCost): goal pixels from the registration
-        against the goal's instance masks where it has them (and `registration` is on), else Eq. 9."""
-        from shared.core.correspondence import registered_correspondences
-        from shared.core.objective import ReprojectionCost
-
+    def goal_ids(self, track: Track) -> dict | None:
+        """{track instance index k: the goal's instance id it is}, or None when the goal has no label_map.
+        Producer ids that are the goal's own (the simulator's) are kept; otherwise (a segmenter's ids, which
+        also change when the tracker re-initialises) each instance is matched to the goal instance whose mean
+        descriptor in the goal image is nearest to its mean keypoint descriptor (one assignment over all,
+        made once per keypoint set). An instance left over has no goal."""
         g = self.goal
+        if g.label_map is None or track.instance_ids is None:
+            return None
+        ids = [int(k) for k in track.instance_ids]
+        src = [int(x) for x in (track.source_instance_ids if track.source_instance_ids is not None else ids)]
+        goal_ids = {int(x) for x in np.unique(g.label_map) if x > 0}
+        if all(x in goal_ids for x in src):
+            return dict(zip(ids, src))
+        if self._assoc_key != track.source_seq:
+            self._assoc_key, self._assoc = track.source_seq, self._associate(track, sorted(goal_ids))
+        return dict(self._assoc)
+
+    def instance_masks(self, track: Track) -> dict | None:
+        """{track instance index k: its goal mask (H, W) bool} (see goal_ids), or None without a label_map."""
+        ids = self.goal_ids(track)
+        return None if ids is None else {k: self.goal.label_map == gid for k, gid in ids.items()}
+
+    def _associate(self, track: Track, goal_ids: list) -> dict:
+        from scipy.optimize import linear_sum_assignment
+
+        from shared.core.correspondence import mask_to_cells
+
+        ks = [int(k) for k in track.instance_ids]
+        if not ks or not goal_ids:
+            return {}
+        feats, inst = np.asarray(track.feats, np.float32), np.asarray(track.instance)
+        cost = np.zeros((len(ks), len(goal_ids)))
+        for j, gid in enumerate(goal_ids):
+            goal_mean = self.feats[mask_to_cells(self.goal.label_map == gid, self.feats.shape[:2])].mean(0)
+            for i, k in enumerate(ks):
+                cost[i, j] = np.linalg.norm(feats[inst == k].mean(0) - goal_mean)
+        rows, cols = linear_sum_assignment(cost)
+        return {ks[r]: goal_ids[c] for r, c in zip(rows, cols)}
+
+    def goal_pixels(self, track: Track) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Per keypoint of the track: Eq. 9's goal pixels (N, 2) and confidence (N,) (in each instance's goal
+        mask where it has one), and the registered goal pixels (N, 2) against the goal masks (None when the
+        goal has no masks or `registration` is off)."""
+        from shared.core.correspondence import goal_correspondences, registered_correspondences
+
+        self._check(track)
+        feats = np.asarray(track.feats, np.float32)
+        masks = self.instance_masks(track)
+        eq9 = goal_correspondences(self.feats, feats, self.goal.image.shape[:2], track.instance, masks, self.s)
+        reg = None
+        if self.registration and masks and any(m.any() for m in masks.values()):
+            reg, _ = registered_correspondences(track.points, track.instance, masks, self.intrinsics,
+                                                self.world_to_camera, [(feats, self.feats, self.feature_weight)],
+                                                occluders=[self.goal.label_map > 0])
+        return eq9, reg
+
+    def _check(self, track: Track) -> None:
         if track.feats is None:
             raise ValueError(f"track {track.seq} carries no feats to match against the goal")
         if track.feats.shape[1] != self.feats.shape[-1]:
             raise ValueError(f"track {track.seq}: {track.feats.shape[1]}-channel descriptors, the goal's have "
                              f"{self.feats.shape[-1]}: fusion's and the planner's `features` must match")
-        masks = None
-        if g.label_map is not None and track.source_instance_ids is not None and track.instance_ids is not None:
-            masks = {int(k): g.label_map == int(src) for k, src in zip(track.instance_ids, track.source_instance_ids)}
-        if self.registration and masks and any(m.any() for m in masks.values()):
-            feats = np.asarray(track.feats, np.float32)
-            reg, _ = registered_correspondences(track.points, track.instance, masks, self.intrinsics,
-                                                self.world_to_camera, [(feats, self.feats, self.feature_weight)],
-                                                occluders=[g.label_map > 0])
-            return ReprojectionCost(self.intrinsics, self.world_to_camera, reg.uv, reg.confidence, g.image.shape[:2])
-        return ReprojectionCost.from_features(self.feats, np.asarray(track.feats, np.float32), self.intrinsics,
-                                              self.world_to_camera, g.image.shape[:2], instance=track.instance,
-                                              instance_masks=masks, s=self.s)
+
+    def cost(self, track: Track):
+        """The Eq. 10 cost over the track's keypoints (ReprojectionCost): goal pixels from the registration
+        against the goal's instance masks where it has them (and `registration` is on), else Eq. 9."""
+        from shared.core.objective import ReprojectionCost
+
+        eq9, reg = self.goal_pixels(track)
+        best = reg if reg is not None else eq9
+        return ReprojectionCost(self.intrinsics, self.world_to_camera, best.uv, best.confidence,
+                                self.goal.image.shape[:2])
 
 
 def _producer_id(track: Track, k: int) -> int:
@@ -225,7 +293,15 @@ def _producer_id(track: Track, k: int) -> int:
 
 
 class ClosedLoop:
-    """The planner's control loop; see the module doc. `run()` until the loop ends or `stop` is set."""
+    """The planner's control loop; see the module doc. `run()` until the loop ends or `stop` is set.
+
+    Beyond one plan per look, the loop keeps per instance (by its goal id, or its producer id without goal
+    masks) what its actions achieved, judged from the next track: an action that did not move the instance
+    (its centroid moved less than a third of what the plan meant) counts against it, and after
+    `grasp_retries` such picks it is pushed instead, after as many such pushes it is set aside; an instance
+    near its goal whose corrections do not lower its error is set aside too (`set_aside_after`). An action the
+    arm refused or interrupted sends the arm home and counts against its instance the same way; after
+    `max_failed_actions` in a row the loop ends `failed`."""
 
     def __init__(self, cfg: PlannerServiceConfig, io: LoopIO, stop: threading.Event | None = None):
         from shared.core.planning import Planner
@@ -241,19 +317,23 @@ class ClosedLoop:
         self.planner = Planner(self.kin, SafetyMonitor(self.kin, SafetyLimits(**cfg.limits)), cfg.planner_config())
         self.backend = None if cfg.features == "color" else make_feature_backend(cfg.features)
         self.home: np.ndarray | None = np.asarray(cfg.home_joints_rad, float) if cfg.home_joints_rad else None
-        self.executed = 0
+        self.model: GoalModel | None = None  # the goal's model, once the goal is there
+        self.executed = 0  # actions carried out, or attempted and refused
         self.max_actions = cfg.max_actions
         self.status = LoopStatus(rig=cfg.rig, state="waiting")
         self._seq = self._cmd_seq = 0
-        self.set_aside: set[int] = set()  # producer ids of instances left where they are
+        self.set_aside: set[int] = set()  # instances left where they are (goal or producer ids)
+        self.push_only: set[int] = set()  # instances whose picks do not move them
         self._stalls: dict[int, int] = {}
-        self._last_action: tuple[int, float] | None = None  # (producer id, its RMS px before the action)
+        self._misses: dict[int, int] = {}  # actions that did not move an instance, since its last change of action
+        self._failed_in_a_row = 0
+        self._last_action: dict | None = None  # what the last action meant to do, judged on the next track
 
     # -- reporting -------------------------------------------------------------------------------------------
     def _report(self, state: str, reason: str = "", cost: float | None = None) -> LoopStatus:
         self._seq += 1
         c = self.status.cost_px2 if cost is None else float(cost)
-        self.status = LoopStatus(rig=self.cfg.rig, seq=self._seq, stamp_ns=time.time_ns(), state=state,
+        self.status = LoopStatus(rig=self.cfg.rig, seq=self._seq, stamp_ns=self.io.now_ns(), state=state,
                                  actions_executed=self.executed, max_actions=self.max_actions, cost_px2=c,
                                  rms_px=float(np.sqrt(max(c, 0.0))), reason=reason[:4000])
         log.info("loop %s (%d/%d actions, RMS %.1f px)%s", state, self.executed, self.max_actions,
@@ -272,6 +352,11 @@ class ClosedLoop:
                 raise TimeoutError(f"no {what} within {timeout_s:.0f} s")
             self.stop.wait(0.05)
         raise LoopStopped()
+
+    def _sleep(self, seconds: float) -> None:
+        self.io.sleep(seconds)
+        if self.stop.is_set():
+            raise LoopStopped()
 
     # -- actions ---------------------------------------------------------------------------------------------
     def action_steps(self, plan) -> list[Step]:
@@ -299,7 +384,7 @@ class ClosedLoop:
 
     def _command(self, step: Step) -> ArmCommand:
         self._cmd_seq += 1
-        kw = dict(rig=self.cfg.rig, seq=self._cmd_seq, stamp_ns=time.time_ns(), arm_id=self.cfg.arm_id,
+        kw = dict(rig=self.cfg.rig, seq=self._cmd_seq, stamp_ns=self.io.now_ns(), arm_id=self.cfg.arm_id,
                   source=f"planner: action {self.executed + 1} {step.label}",
                   max_velocity_scale=self.cfg.velocity_scale)
         if step.kind == "pose":
@@ -308,31 +393,34 @@ class ClosedLoop:
             return ArmCommand(kind="joint_position", joint_positions=np.asarray(step.joints, np.float64), **kw)
         return ArmCommand(kind="gripper", gripper_opening_m=float(step.opening_m), **kw)
 
+    def _refused(self, step: Step, sent_ns: int) -> None:
+        # Refused, interrupted, or dropped as stale (clocks apart, a slow link): either way not carried out.
+        refused = [e for e in self.io.arm_errors_since(sent_ns)
+                   if any(w in e.message for w in ("refused", "interrupted", "dropped"))]
+        if refused:
+            raise ActionFailed(f"{step.label}: the arm did not carry it out: {refused[0].message}", retry=True)
+
     def execute(self, step: Step) -> None:
         """Send one command and wait until the arm has carried it out; raises ActionFailed."""
         before = self._wait("arm state", self.io.arm_state, self.cfg.motion_timeout_s)
         cmd = self._command(step)
         sent_ns = cmd.stamp_ns
         self.io.send(cmd)
-        deadline = time.monotonic() + (self.cfg.gripper_wait_s if step.kind == "gripper" else self.cfg.motion_timeout_s)
+        if step.kind == "gripper":  # the fingers' travel: the arm reports no completion for it
+            self._sleep(self.cfg.gripper_wait_s)
+            self._refused(step, sent_ns)
+            return
+        deadline = time.monotonic() + self.cfg.motion_timeout_s
         while True:
             if self.stop.is_set():
                 raise LoopStopped()
-            # Refused, interrupted, or dropped as stale (clocks apart, a slow link): either way not carried out,
-            # and waiting for the motion timeout would only stall the loop.
-            refused = [e for e in self.io.arm_errors_since(sent_ns)
-                       if any(w in e.message for w in ("refused", "interrupted", "dropped"))]
-            if refused:
-                raise ActionFailed(f"{step.label}: the arm did not carry it out: {refused[0].message}")
+            self._refused(step, sent_ns)
             s = self.io.arm_state()
             if s is not None and (s.estop or s.mode in ("estop", "fault")):
                 raise ActionFailed(f"{step.label}: the arm is in {s.mode} (e-stop)")
-            if step.kind != "gripper" and s is not None and s.commands_executed > before.commands_executed \
-                    and s.mode != "moving":
+            if s is not None and s.commands_executed > before.commands_executed and s.mode != "moving":
                 return
             if time.monotonic() > deadline:
-                if step.kind == "gripper":
-                    return  # the fingers had their time
                 raise ActionFailed(f"{step.label}: not executed within {self.cfg.motion_timeout_s:.0f} s")
             self.stop.wait(0.02)
 
@@ -344,10 +432,12 @@ class ClosedLoop:
             return self.status
 
     def _run(self) -> LoopStatus:
+        from shared.core.planning import decode_action
+
         cfg = self.cfg
         self._report("waiting", "for the goal, the arm state and a track")
         goal = self._wait("goal", self.io.goal, cfg.start_timeout_s)
-        model = GoalModel(cfg, goal, self.backend)
+        model = self.model = GoalModel(cfg, goal, self.backend)
         state = self._wait("arm state", self.io.arm_state, cfg.start_timeout_s)
         if self.home is None:
             self.home = np.asarray(state.joint_positions, float).copy()
@@ -368,24 +458,18 @@ class ClosedLoop:
             try:
                 cost = model.cost(track)
                 per = cost.instance_costs(track.points, track.instance)
-                moved = {}  # how far the tracker carried each instance's centroid since its keypoints (mm)
-                for k, t in zip(track.instance_ids if track.instance_ids is not None else [], track.transforms):
-                    now = np.asarray(track.points, float)[track.instance == k]
-                    start = (now - t[:3, 3]) @ t[:3, :3]
-                    moved[int(k)] = 1000 * float(np.linalg.norm(now.mean(0) - start.mean(0))) if len(now) else 0.0
-                log.info("track %d (keypoints %d): per instance RMS px (keypoints, confidence, mm tracked since "
-                         "the keypoints): %s", track.seq, track.source_seq, ", ".join(
-                             f"{int(k)}: {np.sqrt(c):.1f} ({int((track.instance == k).sum())}, "
-                             f"{float(np.mean(cost.weights[track.instance == k])):.2f}, "
-                             f"{moved.get(int(k), float('nan')):.0f})" for k, (c, _) in per.items()))
-                cost = self._without_set_aside(track, cost, per)
+                self._log_track(track, cost, per)
+                ident = self._identities(track)
+                self._judge_last_action(track, per, ident)
+                cost = self._without_set_aside(track, cost, ident)
                 q = self.io.arm_state().joint_positions
-                plan = self.planner.plan(track.points, track.instance, cost, q)
+                push_only = {k for k, x in ident.items() if x in self.push_only}
+                plan = self.planner.plan(track.points, track.instance, cost, q, push_only=push_only)
             except ValueError as exc:  # this track cannot be planned from: wait for the next one
                 self.io.report_error(f"track {track.seq}: {exc}")
                 ready_ns = track.stamp_ns + 1
                 continue
-            self.io.publish_plan(plan.to_message(cfg.rig, self._seq, time.time_ns()))
+            self.io.publish_plan(plan.to_message(cfg.rig, self._seq, self.io.now_ns()))
             if plan.status == "done":
                 return self._report("done", plan.reason or "goal reached", plan.cost)
             if plan.status != "action":
@@ -393,41 +477,97 @@ class ClosedLoop:
             if self.executed >= self.max_actions:
                 return self._report("limit", f"{self.max_actions} actions executed", plan.cost)
             self._report("executing", f"action {self.executed + 1}: {plan.action_type}", plan.cost)
-            from shared.core.planning import decode_action
-
             k = decode_action(plan.next_action, self.mount)[0]
-            self._last_action = (_producer_id(track, k), float(np.sqrt(per.get(k, (0.0, 0.0))[0])))
+            sel = np.asarray(track.instance) == k
+            now = np.asarray(track.points, float)[sel]
+            predicted = np.asarray(plan.predicted_points[0], float) if len(plan.predicted_points) else None
+            meant = predicted[sel] if predicted is not None and predicted.shape == track.points.shape else now
+            self._last_action = dict(id=ident.get(int(k), int(k)), type=plan.action_type, failed=False,
+                                     rms_px=float(np.sqrt(per.get(k, (0.0, 0.0))[0])),
+                                     centroid=now.mean(0) if len(now) else np.zeros(3),
+                                     meant_m=float(np.linalg.norm(meant.mean(0) - now.mean(0))) if len(now) else 0.0)
             try:
                 for step in self.action_steps(plan):
                     self.execute(step)
+                self._failed_in_a_row = 0
             except ActionFailed as exc:
                 self._home_quietly()
-                return self._report("failed", str(exc), plan.cost)
-            self.executed += 1
-            self.stop.wait(cfg.settle_s)
-            ready_ns = time.time_ns()
+                self._failed_in_a_row += 1
+                if not exc.retry or self._failed_in_a_row >= cfg.max_failed_actions:
+                    return self._report("failed", str(exc), plan.cost)
+                self._last_action["failed"] = True
+                self.io.report_error(f"action {self.executed + 1} not carried out ({exc}); looking again")
+            self.executed += 1  # attempted actions count against the budget too
+            self._sleep(cfg.settle_s)
+            ready_ns = self.io.now_ns()
 
-    def _without_set_aside(self, track: Track, cost, per: dict):
-        """The cost with the instances set aside weighing nothing; first counts the last action against its
-        instance when it did not lower that instance's error by a fifth (and it was only a correction)."""
-        if self._last_action is not None and self.cfg.set_aside_after > 0:
-            src, before = self._last_action
-            self._last_action = None
-            now = {_producer_id(track, int(k)): float(np.sqrt(c)) for k, (c, _) in per.items()}
-            if src in now and before <= self.cfg.correction_px and now[src] > 0.8 * before:
-                self._stalls[src] = self._stalls.get(src, 0) + 1
-                if self._stalls[src] >= self.cfg.set_aside_after and src not in self.set_aside:
+    def _identities(self, track: Track) -> dict:
+        """{track instance index k: the id the loop knows it by}: its goal id, else its producer id."""
+        goal_ids = self.model.goal_ids(track) or {}
+        return {int(k): goal_ids.get(int(k), _producer_id(track, int(k))) for k in np.unique(track.instance)}
+
+    def _log_track(self, track: Track, cost, per: dict) -> None:
+        moved = {}  # how far the tracker carried each instance's centroid since its keypoints (mm)
+        for k, t in zip(track.instance_ids if track.instance_ids is not None else [], track.transforms):
+            now = np.asarray(track.points, float)[track.instance == k]
+            start = (now - t[:3, 3]) @ t[:3, :3]
+            moved[int(k)] = 1000 * float(np.linalg.norm(now.mean(0) - start.mean(0))) if len(now) else 0.0
+        log.info("track %d (keypoints %d): per instance RMS px (keypoints, confidence, mm tracked since the "
+                 "keypoints): %s", track.seq, track.source_seq, ", ".join(
+                     f"{int(k)}: {np.sqrt(c):.1f} ({int((track.instance == k).sum())}, "
+                     f"{float(np.mean(cost.weights[track.instance == k])):.2f}, "
+                     f"{moved.get(int(k), float('nan')):.0f})" for k, (c, _) in per.items()))
+
+    def _judge_last_action(self, track: Track, per: dict, ident: dict) -> None:
+        """Count the last action against its instance when it did not move it (a failed pick becomes pushes,
+        failed pushes set it aside), or when, as a correction near the goal, it did not lower its error by a
+        fifth (set_aside_after such corrections set it aside)."""
+        from shared.core.planning import ACTION_PICK_PLACE
+
+        last, self._last_action = self._last_action, None
+        if last is None:
+            return
+        src = last["id"]
+        by_id = {x: k for k, x in ident.items()}
+        if src not in by_id:
+            return  # not in this track (lost): nothing to judge it by
+        k = by_id[src]
+        now = np.asarray(track.points, float)[np.asarray(track.instance) == k]
+        moved = float(np.linalg.norm(now.mean(0) - last["centroid"])) if len(now) else 0.0
+        if last["failed"] or (last["meant_m"] > 0.02 and moved < last["meant_m"] / 3):
+            self._misses[src] = self._misses.get(src, 0) + 1
+            log.info("instance %d: the %s %s (moved %.0f of %.0f mm), %d in a row", src,
+                     "pick" if last["type"] == ACTION_PICK_PLACE else "push",
+                     "was not carried out" if last["failed"] else "did not move it", 1000 * moved,
+                     1000 * last["meant_m"], self._misses[src])
+            if self._misses[src] >= self.cfg.grasp_retries:
+                self._misses[src] = 0
+                if last["type"] == ACTION_PICK_PLACE and src not in self.push_only:
+                    self.push_only.add(src)
+                    log.info("instance %d: its picks do not move it; pushing it instead", src)
+                elif src not in self.set_aside:
                     self.set_aside.add(src)
-                    log.info("instance %d left where it is: %d corrections did not lower its error (%.1f px)",
-                             src, self._stalls[src], now[src])
+                    log.info("instance %d left where it is: nothing the planner does moves it", src)
+            return
+        self._misses[src] = 0
+        rms_now = float(np.sqrt(per.get(k, (0.0, 0.0))[0]))
+        if self.cfg.set_aside_after > 0 and last["rms_px"] <= self.cfg.correction_px and \
+                rms_now > 0.8 * last["rms_px"]:
+            self._stalls[src] = self._stalls.get(src, 0) + 1
+            if self._stalls[src] >= self.cfg.set_aside_after and src not in self.set_aside:
+                self.set_aside.add(src)
+                log.info("instance %d left where it is: %d corrections did not lower its error (%.1f px)",
+                         src, self._stalls[src], rms_now)
+
+    def _without_set_aside(self, track: Track, cost, ident: dict):
+        """The cost with the instances set aside weighing nothing."""
         if not self.set_aside:
             return cost
         weights = np.array(cost.weights, np.float64, copy=True)
-        for k in np.unique(track.instance):
-            if _producer_id(track, int(k)) in self.set_aside:
-                weights[track.instance == k] = 0.0
+        for k, x in ident.items():
+            if x in self.set_aside:
+                weights[np.asarray(track.instance) == k] = 0.0
         return dataclasses.replace(cost, weights=weights)
-
     def _refine_camera(self, model: GoalModel, track: Track) -> None:
         """Once per goal, before the first plan (the arm at home, the objects at rest): the goal camera
         corrected against one frame set; without frames, or a correction out of bounds, it stays as given."""

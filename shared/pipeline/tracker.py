@@ -21,6 +21,7 @@ import threading
 import numpy as np
 
 from shared.config import BusConfig
+from shared.core.constants import DEFAULT_MU_M
 from shared.core.fusion import DescriptorField, View
 from shared.core.tracking import KeypointTracker, TrackerConfig
 from shared.messages import KeypointSet, RgbdFrame, Track
@@ -33,7 +34,7 @@ class TrackerServiceConfig:
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
-    mu: float = 0.02
+    mu: float = DEFAULT_MU_M
     # The descriptors tracked: "color" (the fused RGB, what fusion publishes with features: color), "bus"
     # (the extraction pool's FeatureMaps, what fusion fuses with features: bus: the same maps, computed once),
     # or a feature backend computed here from the frames, e.g. {"type": "daisy"}: it must match fusion's.

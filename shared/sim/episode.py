@@ -42,6 +42,17 @@ def build_episode_worlds(task: str, seed: int, style: str = "same", cfg: SimConf
     return ep, world, goal
 
 
+def goal_message(rig: str, world, goal, stamp_ns: int):
+    """The Goal the simulator hands the planner: the styled goal image from the reference camera, the
+    approximate camera a user would be given (intrinsics, world→camera), the goal state's instance ids
+    (label_map, the ids the sim-oracle masks use) and the objects' categories as labels."""
+    from shared.messages import Goal
+
+    return Goal(rig=rig, seq=0, stamp_ns=int(stamp_ns), camera_id="reference",
+                labels=[o.category for o in world.objects], image=goal.image, intrinsics=goal.approx_intrinsics,
+                world_to_camera=goal.approx_world_to_camera, label_map=np.asarray(goal.seg, np.int32))
+
+
 def render_episode(task: str, seed: int, steps: int, out_dir, style: str = "same", step_s: float = 0.1,
                    cfg: SimConfig | None = None) -> Path:
     out = Path(out_dir)
