@@ -121,19 +121,15 @@ def build_parser() -> argparse.ArgumentParser:
                                                         "painterly"], help="goal styles (default same)")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--features", default="daisy",
-                   help="a feature backend type (daisy, the weight-free default; classical; dinov2) or color (fused RGB)")
-    p.add_argument("--weights", default=None, help="model directory for --features dinov2")
-    p.add_argument("--masks", choices=["geometry", "sim-oracle"], default="geometry",
-                   help="the rig's instance masks: geometry (weight-free default) or the simulator's")
     p.add_argument("--methods", default="d3fields,2d", help="comma-separated: d3fields (fused), 2d (baseline)")
-    p.add_argument("--max-actions", type=int, default=0, help="per episode (0: two per object plus two; push: six)")
-    p.add_argument("--registration", action=argparse.BooleanOptionalAction, default=True,
-                   help="goal pixels from the rigid registration against the goal masks (--no-registration: Eq. 9 alone)")
-    p.add_argument("--refine-camera", action=argparse.BooleanOptionalAction, default=True,
-                   help="correct the goal camera as given against the static scene (--no-refine-camera: use it as given)")
-    p.add_argument("--tracking", action=argparse.BooleanOptionalAction, default=True,
-                   help="track keypoints between actions (--no-tracking: fuse and correspond afresh every step)")
+    p.add_argument("--config", default="deploy/sim.yaml",
+                   help="the deployment whose stages and configs the episodes run (default deploy/sim.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="PROCESS.KEY=VALUE",
+                   help="override a process's config as `d3f up --set` does, e.g. planner.max_actions=4 or "
+                        "'fusion.masks={type: geometry}' (repeatable)")
+    p.add_argument("--services", action="store_true",
+                   help="run each episode as the deployment's processes over Zenoh (d3f up), not in process")
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds per episode with --services")
     p.add_argument("--out", default="outputs/eval", help="folder for results.json and the bar chart fig5.png")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
 
@@ -181,18 +177,13 @@ def _evaluate(args) -> int:
     from shared import evaluation
     from shared.files import write_text
 
-    features = args.features if args.features == "color" else {"type": args.features}
-    if args.weights and isinstance(features, dict):
-        features["weights"] = args.weights
     methods = [m for m in args.methods.split(",") if m]
     bad = [m for m in methods if m not in evaluation.METHODS]
     if bad or args.episodes < 1:
         raise ValueError(f"methods must be among {evaluation.METHODS} and --episodes ≥ 1 (got {bad}, {args.episodes})")
-    if args.max_actions < 0:
-        raise ValueError(f"--max-actions must be ≥ 0, got {args.max_actions}")
-    cfg = evaluation.EvalConfig(features=features, masks=args.masks, max_actions=args.max_actions, seed=args.seed,
-                                registration=args.registration, tracking=args.tracking,
-                                refine_camera=args.refine_camera)
+    cfg = evaluation.EvalConfig(deployment=args.config, sets=list(args.set), services=args.services,
+                                timeout_s=args.timeout, log_dir=str(Path(args.out) / "logs"))
+    cfg.validate()
     results = evaluation.evaluate(args.task or ["rearrange", "push"], args.style or ["same"], args.episodes,
                                   args.seed, methods, cfg)
     out = Path(args.out)

@@ -497,9 +497,11 @@ def _set_by_process(items: list[str]) -> dict:
 
 
 def up(path: str | Path, log_dir: str | None = None, port: int | None = None, sets: list[str] | None = None,
-       episode: bool = False, timeout_s: float = 0.0, status_period_s: float = 5.0, out=print) -> int:
+       episode: bool = False, timeout_s: float = 0.0, status_period_s: float = 5.0, out=print,
+       outcome: list | None = None) -> int:
     """`d3f up`: run a deployment until Ctrl-C (or, with `episode`, until the simulator reports the end of its
-    episode: progress lines, the final IoU, exit 0; 1 on `timeout_s`). Returns the exit status."""
+    episode: progress lines, the final IoU, exit 0; 1 on `timeout_s`). Returns the exit status; `outcome`, a
+    list, gains the episode's final EpisodeOutcome."""
     import signal
     import threading
     import time
@@ -562,6 +564,8 @@ def up(path: str | Path, log_dir: str | None = None, port: int | None = None, se
             signal.signal(s, h)
     if episode and final:
         f = final[-1]
+        if outcome is not None:
+            outcome.append(f)
         out(f"episode {f.task} (seed {f.episode_seed}) ended: loop {f.loop_state} after {f.actions_executed} "
             f"actions{f' ({f.reason})' if f.reason else ''}")
         out(f"final IoU {f.iou:.3f} (start {f.iou_start:.3f}) after {time.monotonic() - t0:.0f} s")

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from shared import evaluation
+from shared.core.keypoints import single_view_features
 from shared.core.fusion import View
 
 
@@ -23,7 +24,7 @@ def test_single_view_features_read_the_pixel_that_sees_the_point():
                     [0.1, 0.0, 1.0],  # 10 px right
                     [0.0, 0.0, 1.5],  # no view's depth agrees: unseen
                     [0.0, 0.0, -1.0]])  # behind the cameras
-    f = evaluation.single_view_features(pts, [near, far], maps)
+    f = single_view_features(pts, [near, far], maps)
     assert f[0, 0] == pytest.approx(30 * 4 / 255, abs=1e-6) or f[0, 0] == pytest.approx(29 * 4 / 255, abs=1e-6)
     assert f[1, 0] == pytest.approx(f[0, 0] + 40 / 255, abs=1e-6)
     assert not f[2].any() and not f[3].any()
@@ -63,35 +64,43 @@ def test_task_objects_start_and_end_within_the_arms_reach():
 def test_bad_configurations_are_refused():
     from shared.cli import main
 
-    for bad, why in ((dict(masks="oracle"), "masks must be sim-oracle or geometry"),
-                     (dict(per_instance=1), "need per_instance ≥ 3"), (dict(min_tracked=0.0), "min_tracked must be in"),
-                     (dict(tolerance_px=0.0), "the tolerances > 0")):
-        with pytest.raises(ValueError, match=why):
-            evaluation.EvalConfig(**bad).validate()
+    with pytest.raises(ValueError, match=r"success_iou must be in \(0, 1\]"):
+        evaluation.EvalConfig(success_iou=0.0).validate()
+    with pytest.raises(ValueError, match="expected PROCESS.key=value"):
+        evaluation.EvalConfig(sets=["max_actions=3"]).validate()
     with pytest.raises(ValueError, match=r"^method must be one of \('d3fields', '2d'\), got '3d'$"):
         evaluation.run_episode("push", 0, method="3d")
-    assert main(["eval", "--task", "push", "--episodes", "1", "--max-actions", "-1"]) == 2
+    with pytest.raises(ValueError, match=r"task 'debris': the closed loop runs \['push', 'rearrange'\]"):
+        evaluation.run_episode("debris", 0)
+    with pytest.raises(ValueError, match=r"sets name processes \['nosuch'\]"):
+        evaluation.stage_configs("deploy/sim.yaml", ["nosuch.seed=1"])
     assert main(["eval", "--task", "push", "--episodes", "0"]) == 2
+    assert main(["eval", "--task", "push", "--episodes", "1", "--set", "planner.max_actions=-1"]) == 2
 
 
-# The closed loop on short episodes, with the defaults (DAISY features, geometry masks, goal camera refined,
-# registration, tracking). Measured here (keypoints from the surface path): rearrange seed 11 (a box and a
-# fork) ends at IoU 0.86 after 2 actions (2d the same), push seed 3 (a shoe) at 0.97 after 1 (2d the same);
-# Eq. 9 within 20 px 0.62 vs 0.46 and 0.15 vs 0.08. The bars below leave margin for another machine's
-# floating point.
+def test_an_episode_runs_the_deployments_configs_with_its_own_overrides():
+    """The stages an episode runs are deploy/sim.yaml's processes as `d3f up` would start them: their config
+    files, the deployment's `set`, then the episode's task, seed, planner mode and fusion descriptors."""
+    cfg = evaluation.EvalConfig(sets=["planner.max_actions=3"])
+    stages = evaluation.stage_configs(cfg.deployment, evaluation.episode_sets(cfg, "push", 7, "same", "2d"))
+    assert stages.sim.task == "push" and stages.sim.seed == 7 and stages.planner.mode == "push"
+    assert stages.fusion.descriptors == "single_view" and stages.fusion.per_instance == 60  # sim.yaml's set
+    assert stages.fusion.features == "bus" and stages.extractor.features == {"type": "daisy"}
+    assert stages.planner.max_actions == 3 and stages.arm.speed_scale == 0.7
+    assert {stages.sim.rig, stages.fusion.rig, stages.planner.rig, stages.arm.rig} == {"sim"}
+    fused = evaluation.stage_configs(cfg.deployment, evaluation.episode_sets(cfg, "rearrange", 7, "same", "d3fields"))
+    assert fused.fusion.descriptors == "fused" and fused.planner.mode == "pick_place"
+
+
+# Short closed-loop episodes of the deployment's loop (deploy/sim.yaml: sim-oracle masks, DAISY from the
+# extraction stage, the goal camera refined, registration), in process. Measured here: rearrange seed 11 (a box
+# and a fork) IoU 0.00 → 0.70 after 6 actions (loop done; 2d 0.69), push seed 11 (a box) 0.01 → 0.80 after 3
+# (2d 0.83); Eq. 9 within 20 px 0.64 vs 0.43 and 0.88 vs 0.60. The action caps below keep them short.
 @pytest.fixture(scope="module")
 def short_episodes():
-    # The push episodes run in a second process while this one runs the rearrange episodes: each episode is
-    # one process's work, and the machine has two cores.
-    import multiprocessing
-
-    with multiprocessing.get_context("spawn").Pool(1) as pool:
-        push = {m: pool.apply_async(evaluation.run_episode, ("push", 3, "same", m, evaluation.EvalConfig(max_actions=3)))
-                for m in evaluation.METHODS}
-        out = {("rearrange", m): evaluation.run_episode("rearrange", 11, "same", m, evaluation.EvalConfig(max_actions=5))
-               for m in evaluation.METHODS}
-        out.update({("push", m): r.get(timeout=600) for m, r in push.items()})
-    return out
+    caps = {"rearrange": 3, "push": 2}
+    return {(task, m): evaluation.run_episode(task, 11, "same", m, evaluation.EvalConfig(
+        sets=[f"planner.max_actions={caps[task]}"])) for task in caps for m in evaluation.METHODS}
 
 
 @pytest.mark.slow
@@ -100,14 +109,19 @@ def test_a_closed_loop_episode_reaches_its_goal(short_episodes, task):
     res, base = short_episodes[(task, "d3fields")], short_episodes[(task, "2d")]
     assert res.actions >= 1, res.notes
     assert res.iou_final >= 0.6 and res.iou_final > res.iou_start + 0.3, (res.iou_final, res.notes)
-    assert res.success
+    assert res.success and res.mode == "in-process" and res.loop in ("done", "limit", "refused"), res.notes
     assert set(res.correspondence) == set(range(5, 55, 5)) and set(res.registered) == set(range(5, 55, 5))
-    # Fused descriptors find the goal pixels better than one camera's (Eq. 9, before the registration), and
-    # the loop gets at least as close to the goal.
+    # Fused descriptors find the goal pixels better than one camera's (Eq. 9, before the registration). The
+    # final IoUs of one short episode are too close to rank the methods (the evaluation table does, over seeds).
     assert res.correspondence[20] > base.correspondence[20]
-    assert res.iou_final >= base.iou_final - 0.05
-    # Every action is traced, the keypoints were tracked between actions, and the trace says where things went.
+    assert base.iou_final > base.iou_start + 0.3
+    # The goal camera as given is a few px off at the objects' height; refined, a fraction of a pixel.
+    assert res.goal_camera_px["given"] > 1.0 and res.goal_camera_px["used"] < 0.5, res.goal_camera_px
+    # Every executed action is traced, with where its object was, went and should go.
     assert len(res.trace) == res.actions
+    for entry in res.trace:
+        assert entry["object"] is not None and {"before", "reached", "goal", "error_mm", "iou"} <= set(entry)
+        assert entry["action"] == ("pick_place" if task == "rearrange" else "push")
+    assert "planned" in res.trace[0] if task == "rearrange" else "planned" not in res.trace[0]
     first = res.trace[0]
-    assert {"before", "planned", "reached", "goal", "plan_error_mm", "execution_error_mm", "iou"} <= set(first)
-    assert "tracked" in first["tracking"].values()
+    assert first["error_mm"] < 0.5 * np.hypot(first["before"][0] - first["goal"][0], first["before"][1] - first["goal"][1])

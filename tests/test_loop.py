@@ -648,23 +648,25 @@ def test_the_arm_reports_stale_sim_state_and_holds(services, tmp_path):
 # -- the demo deployment, end to end -------------------------------------------------------------------------
 @pytest.mark.slow
 def test_the_demo_deployment_completes_an_episode(tmp_path):
-    """`d3f up --episode` on deploy/sim.yaml, every process its own: the episode ends once the planner has
-    carried out one action through the arm and the sim (the loop's own limit, set to 1 here). Whether the
-    loop reaches its goal is the closed-loop episode of test_evaluation, on the same loop code."""
+    """`d3f up --episode` on deploy/sim.yaml, every process its own, a whole episode to the loop's own end: the
+    push task on seed 11 (one box; in process the loop pushes it from IoU 0.01 to 0.80 in three pushes and stops
+    when no push helps further). Through the services it must make real progress: the final IoU at least 0.3
+    above the start."""
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
     logs = tmp_path / "logs"
     cmd = [sys.executable, "-m", "shared.cli", "up", "--config", "deploy/sim.yaml", "--episode",
            "--logs", str(logs), "--port", str(free_port()), "--timeout", "500",
-           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}", "--set", "planner.max_actions=1"]
+           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}", "--set", "sim.task=push",
+           "--set", "planner.mode=push"]
     done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)
     out = done.stdout + done.stderr
     assert done.returncode == 0, out[-4000:]
-    assert "episode rearrange (seed 11) ended: loop limit after 1 actions" in out and "final IoU" in out, out[-4000:]
+    assert "episode push (seed 11) ended: loop " in out and "final IoU" in out, out[-4000:]
     for name in ("router", "sim", "fusion", "tracker", "planner", "arm"):
         assert (logs / f"{name}.log").stat().st_size > 0
     final = [line for line in out.splitlines() if line.startswith("final IoU")][0]
-    iou = float(final.split()[2])
-    assert 0.0 <= iou <= 1.0
+    iou, start = float(final.split()[2]), float(final.split("(start ")[1].split(")")[0])
+    assert iou >= start + 0.3, (final, out[-3000:])
 
 
 def _listening(port: int) -> bool:

@@ -298,7 +298,8 @@ class _PlanarProblem:
 def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.ndarray,
                     world_to_camera: np.ndarray, features=(), allowed: np.ndarray | None = None,
                     n_theta: int = 36, cap_px: float = 40.0, n_cover: int = 200, ambiguity_px2: float = 15.0,
-                    seed: int = 0) -> Registration | None:
+                    seed: int = 0, prior_theta: float | None = None,
+                    prior_window: float = math.radians(60)) -> Registration | None:
     """The planar rigid motion that carries one instance's keypoints onto its goal mask (see above).
 
     points (n, 3) world metres (n ≥ 3), goal_mask (H, W) bool in the goal image, intrinsics (3, 3) and
@@ -307,7 +308,9 @@ def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.nd
     pixels where a keypoint may fall without penalty besides the mask (other instances' goal masks, which
     can hide part of this one). Search: n_theta turns, each with its translation refined on the silhouette
     from the mask centroid; the turns at local minima within 1.5 × the best + ambiguity_px2 are refined
-    further, and the one with the lowest silhouette + feature cost wins. None when the mask is empty."""
+    further, and the one with the lowest silhouette + feature cost wins. prior_theta (rad): the turn expected
+    from what is known of the instance (an earlier registration and the motion since): of the minima, only
+    those within prior_window of it compete (all of them when none is). None when the mask is empty."""
     goal_mask = np.asarray(goal_mask, bool)
     points = np.asarray(points, np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
@@ -324,6 +327,9 @@ def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.nd
     n = len(cs)
     minima = [i for i in range(n) if cs[i] <= cs[(i - 1) % n] and cs[i] <= cs[(i + 1) % n]
               and cs[i] <= 1.5 * cs.min() + ambiguity_px2]
+    if prior_theta is not None:
+        near = [i for i in minima if abs(math.remainder(thetas[i] - prior_theta, 2 * math.pi)) <= prior_window]
+        minima = near or minima
     best = None
     for i in minima:
         x, sil = pb.refine(coarse[i][0], rng, 48, 4, (math.radians(4), 0.006, 0.006))
@@ -338,11 +344,12 @@ def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.nd
 
 def registered_correspondences(points: np.ndarray, instance: np.ndarray, instance_masks: dict,
                                intrinsics: np.ndarray, world_to_camera: np.ndarray, features=(),
-                               misfit_px2: float = 400.0, seed: int = 0, occluders=None, **kwargs):
+                               misfit_px2: float = 400.0, seed: int = 0, occluders=None, priors=None, **kwargs):
     """`register_planar` for every instance that has a goal mask → (GoalCorrespondence with the registered
     goal pixels, {instance: Registration}). features: (keypoint features (N, C) of all keypoints, goal map,
     weight) terms; occluders: goal masks (H, W) bool of everything that may hide an instance in the goal
-    image (default: the other instances' masks). Confidence: misfit_px2 / (misfit_px2 + silhouette cost),
+    image (default: the other instances' masks); priors: {instance: prior_theta} (see register_planar).
+    Confidence: misfit_px2 / (misfit_px2 + silhouette cost),
     near 1 for a good fit; 0 for an instance without a goal mask (empty or not in the dict)."""
     points = np.asarray(points, np.float64)
     instance = np.asarray(instance)
@@ -359,7 +366,8 @@ def registered_correspondences(points: np.ndarray, instance: np.ndarray, instanc
             [np.asarray(m, bool) for m in occluders]
         allowed = np.logical_or.reduce(others) if others else None
         reg = register_planar(points[idx], masks[k], intrinsics, world_to_camera,
-                              [(np.asarray(f)[idx], g, w) for f, g, w in features], allowed, seed=seed + k, **kwargs)
+                              [(np.asarray(f)[idx], g, w) for f, g, w in features], allowed, seed=seed + k,
+                              prior_theta=(priors or {}).get(k), **kwargs)
         if reg is None:
             continue
         regs[k] = reg

@@ -602,3 +602,33 @@ def extract_keypoints(field: DescriptorField, bounds, per_instance: int = 100, i
     stages.lap("features")
     return KeypointResult(points.cpu().numpy().astype(np.float32), inst_arr.cpu().numpy(), feats, evaluated,
                           candidates, accepted if keep_accepted else None)
+
+
+def single_view_features(points: np.ndarray, views, maps) -> np.ndarray:
+    """Descriptors without fusion (the 2D baseline's, fusion's `descriptors: single_view`): each point (N, 3) world reads the map (h, w, C) of the one view that
+    sees it nearest (in front, inside the image, its depth within 1 cm of the point's), nearest cell with
+    corners aligned; points no view sees get zeros."""
+    n, c = len(points), maps[0].shape[-1]
+    out = np.zeros((n, c), np.float32)
+    best = np.full(n, np.inf)
+    homog = np.c_[points, np.ones(n)]
+    for v, fmap in zip(views, maps):
+        cam = homog @ v.world_to_camera.T
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = v.intrinsics[0, 0] * cam[:, 0] / z + v.intrinsics[0, 2]
+            vv = v.intrinsics[1, 1] * cam[:, 1] / z + v.intrinsics[1, 2]
+        H, W = v.depth_m.shape
+        ui, vi = np.round(u), np.round(vv)
+        inside = (z > 1e-4) & (ui >= 0) & (ui <= W - 1) & (vi >= 0) & (vi <= H - 1)
+        idx = np.nonzero(inside)[0]
+        d = v.depth_m[vi[idx].astype(int), ui[idx].astype(int)]
+        seen = idx[(d > 0) & (np.abs(d - z[idx]) < 0.01) & (z[idx] < best[idx])]
+        if not len(seen):
+            continue
+        h, w = fmap.shape[:2]
+        cu = np.clip(np.round(u[seen] * (w - 1) / max(W - 1, 1)), 0, w - 1).astype(int)
+        cv_ = np.clip(np.round(vv[seen] * (h - 1) / max(H - 1, 1)), 0, h - 1).astype(int)
+        out[seen] = fmap[cv_, cu]
+        best[seen] = z[seen]
+    return out

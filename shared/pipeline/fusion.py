@@ -16,7 +16,7 @@ import torch
 from shared.config import BusConfig
 from shared.core.constants import DEFAULT_MU_M
 from shared.core.fusion import DescriptorField, View, labels_to_probs
-from shared.core.keypoints import KeypointResult, extract_keypoints, extract_keypoints_box
+from shared.core.keypoints import KeypointResult, extract_keypoints, extract_keypoints_box, single_view_features
 from shared.messages import FeatureMap, InstanceMasks, KeypointSet, RgbdFrame
 from shared.pipeline.extraction import PER_VIEW
 
@@ -42,6 +42,9 @@ class FusionServiceConfig:
     # (coarse-to-fine over the whole bounds; ~7× the CPU, the same accepted points: the reference it is checked
     # and benchmarked against, and a frame set whose work grows with the bounds).
     keypoints: str = "surface"
+    # The keypoints' descriptors: "fused" over the views (the method), or "single_view": each read from the one
+    # camera that sees the keypoint nearest (the 2D baseline of the paper's comparison, no fusion).
+    descriptors: str = "fused"
     # Distinct instances one frame set may hold (union over cameras). Per-view probability maps cost
     # H·W·(max_instances + 1)·4 bytes each, so this, not what a message claims, bounds fusion memory.
     max_instances: int = 64
@@ -71,6 +74,8 @@ class FusionServiceConfig:
             raise ValueError(f"max_image_pixels must be at least 1, got {self.max_image_pixels}")
         if self.keypoints not in ("surface", "box"):
             raise ValueError(f"keypoints must be 'surface' or 'box', got {self.keypoints!r}")
+        if self.descriptors not in ("fused", "single_view"):
+            raise ValueError(f"descriptors must be 'fused' or 'single_view', got {self.descriptors!r}")
         if isinstance(self.features, str) and self.features not in ("color", "bus"):
             raise ValueError(f"features must be 'color', 'bus' or a feature backend mapping {{type: ...}}, "
                              f"got {self.features!r}")
@@ -254,6 +259,7 @@ class FrameSetFuser:
         field.should_stop = should_stop
         field.check_stop()
         layer = "feats"
+        maps = [v.color.astype(np.float32) / 255.0 for v in views] if cfg.features == "color" else None
         if cfg.features == "color":
             layer = "color"
             if not box:  # descriptors are sampled at the keypoints only: no per-set table of every image
@@ -267,6 +273,7 @@ class FrameSetFuser:
                 for v in views:  # a backend may take seconds per image: check for a stop between them
                     field.check_stop()
                     feats.append(self.feature_backend.extract(v.color).feats)
+            maps = feats
             if box:
                 field.add_layer("feats", feats)
             else:
@@ -276,6 +283,8 @@ class FrameSetFuser:
         extract = extract_keypoints_box if box else extract_keypoints
         res = extract(field, np.asarray(cfg.bounds).reshape(3, 2), cfg.per_instance, masks=masks,
                       feature_layer=layer, keep_accepted=keep_accepted, profile=profile)
+        if cfg.descriptors == "single_view" and len(res.points):
+            res = dataclasses.replace(res, feats=single_view_features(res.points, views, maps))
         return FusedSet(res, labels, ids)
 
 

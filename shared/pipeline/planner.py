@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from typing import Protocol
@@ -190,6 +191,7 @@ class GoalModel:
         is_dino = isinstance(cfg.features, dict) and cfg.features.get("type") == "dinov2"
         self.s = cfg.s if cfg.s > 0 else (0.5 if is_dino else 30.0)
         self._assoc_key, self._assoc = None, {}
+        self.registrations: dict = {}
 
     def refine_camera(self, frames: list[RgbdFrame], mu: float, object_xy: np.ndarray | None):
         """Correct the goal camera against the static scene of one frame set (its table, away from the goal's
@@ -248,10 +250,12 @@ class GoalModel:
         rows, cols = linear_sum_assignment(cost)
         return {ks[r]: goal_ids[c] for r, c in zip(rows, cols)}
 
-    def goal_pixels(self, track: Track) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """Per keypoint of the track: Eq. 9's goal pixels (N, 2) and confidence (N,) (in each instance's goal
-        mask where it has one), and the registered goal pixels (N, 2) against the goal masks (None when the
-        goal has no masks or `registration` is off)."""
+    def goal_pixels(self, track: Track, priors: dict | None = None):
+        """Per keypoint of the track: Eq. 9's goal pixels and confidence (a GoalCorrespondence, in each
+        instance's goal mask where it has one), and the registered ones against the goal masks (None when the
+        goal has no masks or `registration` is off). priors {instance index: turn (rad)}: what the loop expects
+        each instance's registration to turn it by (see register_planar's prior_theta). Keeps the
+        registrations ({instance index: Registration}) in `registrations`."""
         from shared.core.correspondence import goal_correspondences, registered_correspondences
 
         self._check(track)
@@ -260,9 +264,9 @@ class GoalModel:
         eq9 = goal_correspondences(self.feats, feats, self.goal.image.shape[:2], track.instance, masks, self.s)
         reg = None
         if self.registration and masks and any(m.any() for m in masks.values()):
-            reg, _ = registered_correspondences(track.points, track.instance, masks, self.intrinsics,
-                                                self.world_to_camera, [(feats, self.feats, self.feature_weight)],
-                                                occluders=[self.goal.label_map > 0])
+            reg, self.registrations = registered_correspondences(
+                track.points, track.instance, masks, self.intrinsics, self.world_to_camera,
+                [(feats, self.feats, self.feature_weight)], occluders=[self.goal.label_map > 0], priors=priors)
         return eq9, reg
 
     def _check(self, track: Track) -> None:
@@ -272,15 +276,24 @@ class GoalModel:
             raise ValueError(f"track {track.seq}: {track.feats.shape[1]}-channel descriptors, the goal's have "
                              f"{self.feats.shape[-1]}: fusion's and the planner's `features` must match")
 
-    def cost(self, track: Track):
+    def cost(self, track: Track, priors: dict | None = None):
         """The Eq. 10 cost over the track's keypoints (ReprojectionCost): goal pixels from the registration
         against the goal's instance masks where it has them (and `registration` is on), else Eq. 9."""
         from shared.core.objective import ReprojectionCost
 
-        eq9, reg = self.goal_pixels(track)
+        eq9, reg = self.goal_pixels(track, priors)
         best = reg if reg is not None else eq9
         return ReprojectionCost(self.intrinsics, self.world_to_camera, best.uv, best.confidence,
                                 self.goal.image.shape[:2])
+
+
+def _planar_turn(before: np.ndarray, after: np.ndarray) -> float:
+    """The turn (rad, about the vertical) of the rigid planar motion that best carries points before (n, 3) onto
+    after (n, 3); 0 for fewer than two points."""
+    if len(before) < 2:
+        return 0.0
+    a, b = before[:, :2] - before[:, :2].mean(0), after[:, :2] - after[:, :2].mean(0)
+    return float(math.atan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum()))
 
 
 def _producer_id(track: Track, k: int) -> int:
@@ -328,6 +341,7 @@ class ClosedLoop:
         self._misses: dict[int, int] = {}  # actions that did not move an instance, since its last change of action
         self._failed_in_a_row = 0
         self._last_action: dict | None = None  # what the last action meant to do, judged on the next track
+        self._turns: dict[int, float] = {}  # per instance, the turn (rad) its last registration found
 
     # -- reporting -------------------------------------------------------------------------------------------
     def _report(self, state: str, reason: str = "", cost: float | None = None) -> LoopStatus:
@@ -408,20 +422,23 @@ class ClosedLoop:
         self.io.send(cmd)
         if step.kind == "gripper":  # the fingers' travel: the arm reports no completion for it
             self._sleep(self.cfg.gripper_wait_s)
+            s = self.io.arm_state()
+            if s is not None and (s.estop or s.mode in ("estop", "fault")):
+                raise ActionFailed(f"{step.label}: the arm is in {s.mode} (e-stop)")
             self._refused(step, sent_ns)
             return
         deadline = time.monotonic() + self.cfg.motion_timeout_s
         while True:
             if self.stop.is_set():
                 raise LoopStopped()
-            self._refused(step, sent_ns)
-            s = self.io.arm_state()
+            s = self.io.arm_state()  # an e-stop first: the refusals it causes must not read as retryable
             if s is not None and (s.estop or s.mode in ("estop", "fault")):
                 raise ActionFailed(f"{step.label}: the arm is in {s.mode} (e-stop)")
+            self._refused(step, sent_ns)
             if s is not None and s.commands_executed > before.commands_executed and s.mode != "moving":
                 return
             if time.monotonic() > deadline:
-                raise ActionFailed(f"{step.label}: not executed within {self.cfg.motion_timeout_s:.0f} s")
+                raise ActionFailed(f"{step.label}: not executed within {self.cfg.motion_timeout_s:g} s")
             self.stop.wait(0.02)
 
     # -- the loop --------------------------------------------------------------------------------------------
@@ -456,10 +473,11 @@ class ClosedLoop:
             first = False
             self._report("planning", f"from track {track.seq} (keypoints {track.source_seq})")
             try:
-                cost = model.cost(track)
+                ident = self._identities(track)
+                cost = model.cost(track, self._turn_priors(track, ident))
+                self._turns = {ident[int(k)]: r.theta for k, r in model.registrations.items() if int(k) in ident}
                 per = cost.instance_costs(track.points, track.instance)
                 self._log_track(track, cost, per)
-                ident = self._identities(track)
                 self._judge_last_action(track, per, ident)
                 cost = self._without_set_aside(track, cost, ident)
                 q = self.io.arm_state().joint_positions
@@ -471,7 +489,8 @@ class ClosedLoop:
                 continue
             self.io.publish_plan(plan.to_message(cfg.rig, self._seq, self.io.now_ns()))
             if plan.status == "done":
-                return self._report("done", plan.reason or "goal reached", plan.cost)
+                aside = f"; left where they are: instances {sorted(self.set_aside)}" if self.set_aside else ""
+                return self._report("done", (plan.reason or "goal reached") + aside, plan.cost)
             if plan.status != "action":
                 return self._report("refused", plan.reason, plan.cost)
             if self.executed >= self.max_actions:
@@ -485,7 +504,8 @@ class ClosedLoop:
             self._last_action = dict(id=ident.get(int(k), int(k)), type=plan.action_type, failed=False,
                                      rms_px=float(np.sqrt(per.get(k, (0.0, 0.0))[0])),
                                      centroid=now.mean(0) if len(now) else np.zeros(3),
-                                     meant_m=float(np.linalg.norm(meant.mean(0) - now.mean(0))) if len(now) else 0.0)
+                                     meant_m=float(np.linalg.norm(meant.mean(0) - now.mean(0))) if len(now) else 0.0,
+                                     turn=_planar_turn(now, meant))
             try:
                 for step in self.action_steps(plan):
                     self.execute(step)
@@ -500,6 +520,24 @@ class ClosedLoop:
             self.executed += 1  # attempted actions count against the budget too
             self._sleep(cfg.settle_s)
             ready_ns = self.io.now_ns()
+
+    def _turn_priors(self, track: Track, ident: dict) -> dict:
+        """{instance index: the turn its registration should find}: the last registration's, less the turn the
+        last action meant to give the instance it acted on when that instance moved (so the registration does
+        not flip between poses its silhouette cannot tell apart as the keypoints are found afresh)."""
+        last = self._last_action
+        out = {}
+        for k, x in ident.items():
+            if x not in self._turns:
+                continue
+            turn = 0.0
+            if last is not None and last["id"] == x and not last["failed"]:
+                now = np.asarray(track.points, float)[np.asarray(track.instance) == k]
+                moved = float(np.linalg.norm(now.mean(0) - last["centroid"])) if len(now) else 0.0
+                if moved >= last["meant_m"] / 3:
+                    turn = last["turn"]
+            out[k] = float(math.remainder(self._turns[x] - turn, 2 * math.pi))
+        return out
 
     def _identities(self, track: Track) -> dict:
         """{track instance index k: the id the loop knows it by}: its goal id, else its producer id."""

@@ -46,10 +46,12 @@ class StageConfigs:
 
 class SimLoopIO:
     """`LoopIO` over an in-process SimWorld (see the module doc). `world` is the episode's world at its start
-    state, `goal` its GoalImage. After the loop: `plans`, `statuses`, `errors` (ErrorReport), `tracks` (every
-    Track handed to the loop) and `actions` (per executed motion command: its label and the world time)."""
+    state, `goal` its GoalImage; `observer(stamp_ns, rendered)`, if given, sees every frame set as rendered
+    (the simulator's views, ground truth included) before any stage does. After the loop: `plans`, `statuses`,
+    `errors` (ErrorReport), `tracks` (every Track handed to the loop), `planned` ((Plan, the Track it was
+    planned from) pairs) and `actions` (per executed motion command: its label and the world time)."""
 
-    def __init__(self, cfgs: StageConfigs, world, goal):
+    def __init__(self, cfgs: StageConfigs, world, goal, observer=None):
         from shared.drivers.arm import SimWorldArm
         from shared.pipeline.extraction import Extractor
         from shared.pipeline.fusion import FrameSetFuser, assembly_parts
@@ -60,7 +62,7 @@ class SimLoopIO:
         from shared.robot.safety import SafetyLimits
         from shared.sim.episode import goal_message
 
-        self.cfgs, self.world = cfgs, world
+        self.cfgs, self.world, self.observer = cfgs, world, observer
         self.rig = cfgs.planner.rig
         self._t0_ns, self._sim_t0 = time.time_ns(), float(world.data.time)
         self.mount = ArmMount(cfgs.arm.base_xyz_m, cfgs.arm.base_rpy_rad)
@@ -83,6 +85,7 @@ class SimLoopIO:
         self.statuses: list[LoopStatus] = []
         self.errors: list[ErrorReport] = []
         self.tracks: list[Track] = []
+        self.planned: list[tuple[Plan, Track]] = []
         self.keypoint_sets: int = 0
         self.actions: list[tuple[str, float]] = []
 
@@ -157,7 +160,10 @@ class SimLoopIO:
         self._frame_seq += 1
         entry = {}
         sim = self.cfgs.sim
-        for i, r in enumerate(self.world.render_all()):
+        rendered = self.world.render_all()
+        if self.observer is not None:
+            self.observer(stamp, rendered)
+        for i, r in enumerate(rendered):
             cam = str(i)
             frame, masks = camera_messages(self.rig, self._frame_seq, stamp, cam, r.color, r.depth_m, r.intrinsics,
                                            r.world_to_camera, r.seg if sim.publish_masks else None, self.names)
@@ -216,6 +222,8 @@ class SimLoopIO:
 
     def publish_plan(self, plan: Plan) -> None:
         self.plans.append(plan)
+        if self.tracks:
+            self.planned.append((plan, self.tracks[-1]))
 
     def publish_status(self, status: LoopStatus) -> None:
         self.statuses.append(status)
