@@ -62,7 +62,11 @@ def test_make_test_runs_pytest_on_tests_after_installing():
     tokens = shlex.split(recipe[0])
     m = tokens.index("-m")
     assert tokens[m - 1] == "$(PY)" and tokens[m + 1] == "pytest"
-    assert [t.rstrip("/") for t in tokens[m + 2:] if not t.startswith("-")] == ["tests"]
+    args = tokens[m + 2:]
+    # Options and their values (-n $(TEST_WORKERS), --dist loadfile) aside, the one path is tests/.
+    paths = [t for i, t in enumerate(args) if not t.startswith("-") and not (i and args[i - 1] in ("-n", "--dist"))]
+    assert [t.rstrip("/") for t in paths] == ["tests"]
+    assert args[args.index("--dist") + 1] == "loadfile"  # a file's module fixtures are built once
 
 
 def test_make_installs_the_cpu_torch_before_the_project():

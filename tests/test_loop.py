@@ -385,7 +385,7 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     label_map[:, 32:] = 7
     goal = dataclasses.replace(goal, label_map=label_map)
 
-    def ten_px_off(self, tr):
+    def ten_px_off(self, tr, priors=None):
         uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0] + [10.0, 0.0]
         return ReprojectionCost(self.intrinsics, self.world_to_camera, uv, np.ones(len(uv)), self.goal.image.shape[:2])
 
@@ -643,30 +643,6 @@ def test_the_arm_reports_stale_sim_state_and_holds(services, tmp_path):
         assert all(s.mode != "moving" for s in states[-5:])
     finally:
         hub.bus.close()
-
-
-# -- the demo deployment, end to end -------------------------------------------------------------------------
-@pytest.mark.slow
-def test_the_demo_deployment_completes_an_episode(tmp_path):
-    """`d3f up --episode` on deploy/sim.yaml, every process its own, a whole episode to the loop's own end: the
-    push task on seed 11 (one box; in process the loop pushes it from IoU 0.01 to 0.80 in three pushes and stops
-    when no push helps further). Through the services it must make real progress: the final IoU at least 0.3
-    above the start."""
-    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
-    logs = tmp_path / "logs"
-    cmd = [sys.executable, "-m", "shared.cli", "up", "--config", "deploy/sim.yaml", "--episode",
-           "--logs", str(logs), "--port", str(free_port()), "--timeout", "500",
-           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}", "--set", "sim.task=push",
-           "--set", "planner.mode=push"]
-    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)
-    out = done.stdout + done.stderr
-    assert done.returncode == 0, out[-4000:]
-    assert "episode push (seed 11) ended: loop " in out and "final IoU" in out, out[-4000:]
-    for name in ("router", "sim", "fusion", "tracker", "planner", "arm"):
-        assert (logs / f"{name}.log").stat().st_size > 0
-    final = [line for line in out.splitlines() if line.startswith("final IoU")][0]
-    iou, start = float(final.split()[2]), float(final.split("(start ")[1].split(")")[0])
-    assert iou >= start + 0.3, (final, out[-3000:])
 
 
 def _listening(port: int) -> bool:

@@ -127,7 +127,8 @@ def test_fusion_run_returns_soon_after_stop_mid_frame_set(synth_scene, caplog):
         with caplog.at_level(logging.INFO, logger="d3f.fusion"):
             for key, msg in _frame_set(views, segs):
                 hub.publish(key, msg)
-            assert wait_for(lambda: "frame set 1 (frames 1): fusing" in caplog.text, 20)
+            # Generous: beside a whole deployment on two cores the set may take a while to arrive and start.
+            assert wait_for(lambda: "frame set 1 (frames 1): fusing" in caplog.text, 60)
             time.sleep(0.3)
             assert worker.is_alive() and not got
             t0 = time.monotonic()
