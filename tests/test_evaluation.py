@@ -98,9 +98,10 @@ def test_an_episode_runs_the_deployments_configs_with_its_own_overrides():
 # (2d 0.83); Eq. 9 within 20 px 0.64 vs 0.43 and 0.88 vs 0.60. The action caps below keep them short.
 @pytest.fixture(scope="module")
 def short_episodes():
-    caps = {"rearrange": 3, "push": 2}
+    # The baseline is compared on its first look's correspondences: one action of it is enough.
+    caps = {("rearrange", "d3fields"): 3, ("push", "d3fields"): 2, ("rearrange", "2d"): 1, ("push", "2d"): 1}
     return {(task, m): evaluation.run_episode(task, 11, "same", m, evaluation.EvalConfig(
-        sets=[f"planner.max_actions={caps[task]}"])) for task in caps for m in evaluation.METHODS}
+        sets=[f"planner.max_actions={cap}"])) for (task, m), cap in caps.items()}
 
 
 @pytest.mark.slow
@@ -114,7 +115,7 @@ def test_a_closed_loop_episode_reaches_its_goal(short_episodes, task):
     # Fused descriptors find the goal pixels better than one camera's (Eq. 9, before the registration). The
     # final IoUs of one short episode are too close to rank the methods (the evaluation table does, over seeds).
     assert res.correspondence[20] > base.correspondence[20]
-    assert base.iou_final > base.iou_start + 0.3
+    assert base.actions == 1 and base.iou_final > base.iou_start
     # The goal camera as given is a few px off at the objects' height; refined, a fraction of a pixel.
     assert res.goal_camera_px["given"] > 1.0 and res.goal_camera_px["used"] < 0.5, res.goal_camera_px
     # Every executed action is traced, with where its object was, went and should go.

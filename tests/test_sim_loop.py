@@ -109,8 +109,8 @@ def test_the_same_seed_gives_the_same_actions(episode):
     """Simulated time and one thread per stage: two runs of an episode plan the same actions."""
     runs = []
     for _ in range(2):
-        ep, world, goal, io, stages = episode(sets=["planner.max_actions=2"])
+        ep, world, goal, io, stages = episode(sets=["planner.max_actions=1"])
         ClosedLoop(stages.planner, io).run()
         runs.append(np.concatenate([p.actions[:1] for p in io.plans if len(p.actions)]))
-    assert runs[0].shape == runs[1].shape and len(runs[0]) >= 1
+    assert runs[0].shape == runs[1].shape and len(runs[0]) == 2  # the action, and the plan after it
     np.testing.assert_allclose(runs[0], runs[1], atol=1e-9)

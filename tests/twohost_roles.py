@@ -1,4 +1,4 @@
-"""The two processes of the two-host test (test_two_hosts.py), each run inside its own network namespace:
+"""The two processes of the two-host test (test_deployments.py), each run inside its own network namespace:
 
   robot ADDR PORT CERTS   the router (deploy/zenoh/router-tls.json5 on tls/ADDR:PORT), the sim and arm
                           services, and a fusion-identity client counting the features that come back

@@ -1,4 +1,6 @@
-"""Two hosts for real: network namespaces made by the test, joined by a veth pair with addresses of its own.
+"""The default deployment end to end, in one file so that the suite runs its whole deployments one after another
+(each is a dozen processes on a small machine): on one host, a whole episode; then on two hosts for real:
+network namespaces made by the test, joined by a veth pair with addresses of its own.
 The robot host runs the router (the committed mutual-TLS configuration), the sim and the arm; the GPU host
 runs an extraction worker that turns every camera frame into a feature message. Frames and features cross
 the link over TLS; cutting the link stops them while the arm holds still and trusted; they flow again when
@@ -24,6 +26,27 @@ from tests.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
+
+
+def test_the_demo_deployment_completes_an_episode(tmp_path):
+    """`d3f up --episode` on deploy/sim.yaml, every process its own, a whole episode to the loop's own end: the
+    push task on seed 3 (one shoe; in process the loop pushes it from IoU 0.37 to 0.97 in three pushes, `done`).
+    Through the services it must make real progress: the final IoU at least 0.3 above the start."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", MUJOCO_GL="egl")
+    logs = tmp_path / "logs"
+    cmd = [sys.executable, "-m", "shared.cli", "up", "--config", "deploy/sim.yaml", "--episode",
+           "--logs", str(logs), "--port", str(free_port()), "--timeout", "500",
+           "--set", f"arm.operator_socket={tmp_path / 'arm.sock'}", "--set", "sim.task=push",
+           "--set", "sim.seed=3", "--set", "planner.mode=push"]
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=560)
+    out = done.stdout + done.stderr
+    assert done.returncode == 0, out[-4000:]
+    assert "episode push (seed 3) ended: loop " in out and "final IoU" in out, out[-4000:]
+    for name in ("router", "sim", "fusion", "tracker", "planner", "arm"):
+        assert (logs / f"{name}.log").stat().st_size > 0
+    final = [line for line in out.splitlines() if line.startswith("final IoU")][0]
+    iou, start = float(final.split()[2]), float(final.split("(start ")[1].split(")")[0])
+    assert iou >= start + 0.3, (final, out[-3000:])
 
 
 def _ip(*args, check=True):
