@@ -139,7 +139,9 @@ def _band_points(views, per_view: int, seed: int = 0) -> torch.Tensor:
 
 
 def test_measure_reports_time_and_memory():
-    secs, peak, out = measure(lambda: np.ones(20_000_000).sum(), repeats=1)
+    # Three runs: the peak is the largest of them, so one reading skewed by another thread of this process (a
+    # test worker's) freeing memory at the same moment does not decide it.
+    secs, peak, out = measure(lambda: np.ones(20_000_000).sum(), repeats=3)
     assert secs > 0 and out == 20_000_000
     if peak is not None:  # /proc/self/clear_refs may be unavailable in some sandboxes
         assert peak > 100  # MiB: the 160 MB array

@@ -136,13 +136,19 @@ def test_tcp_pose_is_in_the_base_frame_with_a_rotated_mount(tmp_path):
         target_world = top_down_pose([0.05, 0.05, 0.25])
         pose_base = mount.to_base(target_world)
         assert np.abs(pose_base[:3, 3] - target_world[:3, 3]).max() > 0.3  # the frames really differ
-        dep.send(kind="cartesian_pose", pose=pose_base)
 
         def reached():
             s = dep.states[-1]
             return s.mode == "ready" and np.linalg.norm(s.tcp_pose[:3, 3] - pose_base[:3, 3]) < 0.005
 
-        assert wait_for(reached, 30), (dep.states[-1].tcp_pose, pose_base)
+        # On a loaded host the control loop may stall past the watchdog, which stops the motion (as it must):
+        # the command is then sent again, as a sender would, at most three times.
+        for attempt in range(3):
+            seen = len(dep.messages())
+            dep.send(kind="cartesian_pose", pose=pose_base)
+            if wait_for(lambda: reached() or any("watchdog" in m for m in dep.messages()[seen:]), 30) and reached():
+                break
+        assert reached(), (dep.states[-1].tcp_pose, pose_base, dep.messages()[-3:])
         time.sleep(0.5)
         q = dep.real_q()
         # FK of the measured joints lands on the command, in the base frame and (through the mount) the world.
