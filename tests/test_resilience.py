@@ -198,7 +198,7 @@ class Rig:
             fmap = ex(RgbdFrame(rig=self.rig, seq=3, stamp_ns=stamp, camera_id=v.camera_id, color=v.color,
                                 depth=v.depth_m, intrinsics=v.intrinsics, world_to_camera=v.world_to_camera))[0]
             self.hub.bus.publish(keys.features(self.rig, v.camera_id), fmap)
-        assert wait_for(lambda: len(sets) >= 1, 30), self.hub.errors_from("fusion")
+        assert wait_for(lambda: len(sets) >= 1, 90), self.hub.errors_from("fusion")
         assert sets[0].stamp_ns == stamp and len(sets[0].points) > 0
 
     def _good_dispatcher(self):

@@ -12,6 +12,9 @@ from shared.pipeline.sim_loop import SimLoopIO
 from shared.sim.episode import build_episode_worlds
 from shared.sim.tasks import goal_iou
 
+# The goal camera's refinement (a few seconds per episode) has no part in how these loops end.
+NO_REFINEMENT = "planner.refine_goal_camera=false"
+
 
 def _episode(task="push", seed=11, sets=(), io_class=SimLoopIO):
     cfg = evaluation.EvalConfig(sets=list(sets))
@@ -48,7 +51,7 @@ def test_the_loop_ends_done_when_every_instance_is_at_its_goal(episode):
 def test_the_loop_ends_refused_when_no_safe_action_helps(episode):
     """The planner's safety limits (as the arm's) keep the TCP above 0.5 m: no push can reach the object."""
     limits = "planner.limits={workspace_min_m: [-0.95, -0.75, 0.5], workspace_max_m: [0.7, 0.75, 1.3]}"
-    ep, world, goal, io, stages = episode(sets=[limits])
+    ep, world, goal, io, stages = episode(sets=[limits, NO_REFINEMENT])
     q0 = world.arm_state().q_rad.copy()
     end = ClosedLoop(stages.planner, io).run()
     assert end.state == "refused" and end.actions_executed == 0, end
@@ -65,7 +68,7 @@ def test_an_estop_mid_action_ends_the_loop_failed_and_nothing_moves_after_it(epi
                 self.executed_at_estop = self.executed
             super().send(cmd)
 
-    ep, world, goal, io, stages = episode(io_class=EstopDuringPush)
+    ep, world, goal, io, stages = episode(sets=[NO_REFINEMENT], io_class=EstopDuringPush)
     end = ClosedLoop(stages.planner, io).run()
     assert end.state == "failed" and "estop" in end.reason, end
     assert any("refused" in e.message and "e-stop engaged" in e.message for e in io.errors), io.errors
@@ -81,7 +84,7 @@ def test_a_motion_the_arm_never_reports_ends_the_loop_failed_after_the_motion_ti
             if cmd.kind != "cartesian_pose":
                 super().send(cmd)  # poses vanish: no refusal, no execution
 
-    ep, world, goal, io, stages = episode(sets=["planner.motion_timeout_s=0.3"], io_class=Silent)
+    ep, world, goal, io, stages = episode(sets=["planner.motion_timeout_s=0.3", NO_REFINEMENT], io_class=Silent)
     end = ClosedLoop(stages.planner, io).run()
     assert end.state == "failed" and "not executed within 0.3 s" in end.reason, end
     assert end.actions_executed == 0
@@ -98,7 +101,7 @@ def test_a_track_that_cannot_be_planned_from_is_reported_and_the_next_one_is_use
                 return dataclasses.replace(t, feats=np.zeros((len(t.points), 3), np.float32))
             return t
 
-    ep, world, goal, io, stages = episode(sets=["planner.max_actions=1"], io_class=OneBadTrack)
+    ep, world, goal, io, stages = episode(sets=["planner.max_actions=1", NO_REFINEMENT], io_class=OneBadTrack)
     end = ClosedLoop(stages.planner, io).run()
     bad = [e.message for e in io.errors if "channel descriptors" in e.message]
     assert len(bad) == 1 and "fusion's and the planner's `features` must match" in bad[0], io.errors
