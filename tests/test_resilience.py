@@ -434,6 +434,13 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
         assert wait_for(lambda: up == set(out), 30), up
         assert wait_subscribed(hub.bus.session, *[k for rig in out for k in (keys.keypoints(rig),
                                                                              keys.rgbd(rig, cams[0]))])
+        import zenoh
+
+        from shared.codec import encode
+
+        def put_live(key, msg):  # frames are droppable streams: here every one must arrive, even on a loaded host
+            hub.bus.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
         t0 = 7_000_000_000
         hub.bus.publish(keys.keypoints(live_rig), _keypoints(views, segs, t0, live_rig, per_instance=8))
         time.sleep(0.3)
@@ -442,7 +449,7 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
             stamp = t0 + k * 1_000_000_000
             for v in views:
                 depth = np.where(rng.random(v.depth_m.shape) < 0.05, 0, v.depth_m).astype(np.float32)
-                hub.bus.publish(keys.rgbd(live_rig, v.camera_id), RgbdFrame(
+                put_live(keys.rgbd(live_rig, v.camera_id), RgbdFrame(
                     rig=live_rig, seq=k + 1, stamp_ns=stamp, camera_id=v.camera_id, color=v.color, depth=depth,
                     intrinsics=v.intrinsics, world_to_camera=v.world_to_camera))
             assert wait_for(lambda: len(out[live_rig]) == k + 1, 30, 0.05), (k, hub.errors_from("tracker"))
@@ -450,8 +457,6 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
         rec.close()
 
         def put(key, payload):  # blocks rather than drops when the link is busy: each sample goes out once
-            import zenoh
-
             hub.bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             if "/keypoints" in key:
                 time.sleep(0.3)  # as live: the reference before the frames
