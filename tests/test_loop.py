@@ -406,6 +406,57 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     assert loop.set_aside == {5}  # by its goal id (here the producers' id), which survives re-initialisations
 
 
+def test_planner_loop_pushes_an_instance_its_picks_do_not_move():
+    """Every pick is carried out but the object stays where it was (the track does not move): after
+    grasp_retries such picks the planner is asked to push that instance instead."""
+    from shared.core.planning import ACTION_PICK_PLACE, PlanResult
+    from shared.pipeline.planner import ClosedLoop, PlannerServiceConfig
+
+    track, goal, grasp, place, _ = _plan_and_inputs()
+    io = ScriptedIO(track, goal)
+    loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=4, grasp_retries=2, settle_s=0.0,
+                                           gripper_wait_s=0.01, refine_goal_camera=False), io)
+    asked = []
+
+    def plan(points, instance, cost, q, push_only=()):
+        asked.append(set(push_only))
+        moved = np.asarray(points) + [0.0, 0.15, 0.0]  # the plan means to carry it 15 cm
+        return PlanResult("action", ACTION_PICK_PLACE, loop.planner.encode(1, grasp, place)[None],
+                          np.stack([grasp, place])[None], moved[None], 100.0, np.array([10.0]))
+
+    loop.planner.plan = plan
+    final = loop.run()
+    assert final.state == "limit"
+    assert asked == [set(), set(), {1}, {1}, {1}], asked  # two missed picks, then pushes of instance 1
+    assert loop.push_only == {5}  # known by its goal id
+
+
+def test_goal_instances_are_matched_by_descriptor_when_the_producers_ids_are_not_the_goals():
+    """Masks from a segmenter number instances their own way (1, 2); the goal's label map uses 5 and 7. Each
+    instance is the goal instance whose mean colour in the goal image is nearest to its keypoints' mean."""
+    from shared.pipeline.planner import GoalModel, PlannerServiceConfig
+
+    track, goal, *_ = _plan_and_inputs()
+    pts = np.concatenate([track.points, track.points + [0.0, 0.1, 0.0]])
+    blue, red = np.array([0.1, 0.1, 0.9], np.float32), np.array([0.9, 0.1, 0.1], np.float32)
+    track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
+                                transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
+                                feats=np.repeat(np.stack([blue, red]), 12, axis=0),
+                                source_instance_ids=np.array([1, 2], np.int32))
+    image = np.zeros((48, 64, 3), np.uint8)
+    label_map = np.zeros((48, 64), np.int32)
+    image[:, :32], label_map[:, :32] = (230, 25, 25), 5
+    image[:, 32:], label_map[:, 32:] = (25, 25, 230), 7
+    model = GoalModel(PlannerServiceConfig(rig="p", goal_stride=1), dataclasses.replace(goal, image=image,
+                                                                                        label_map=label_map))
+    assert model.goal_ids(track) == {1: 7, 2: 5}
+    masks = model.instance_masks(track)
+    assert masks[1][:, 32:].all() and not masks[1][:, :32].any()
+    # Producer ids that are the goal's own are kept as they are.
+    own = dataclasses.replace(track, source_instance_ids=np.array([5, 7], np.int32))
+    assert model.goal_ids(own) == {1: 5, 2: 7}
+
+
 def test_planner_loop_looks_again_after_a_refused_action_and_ends_failed_when_refusals_go_on():
     """The arm refuses one command of every action: each time the loop sends the arm home, reports it and
     plans again from a fresh look; after max_failed_actions refusals in a row it ends `failed`."""
