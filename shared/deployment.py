@@ -485,7 +485,7 @@ def readiness(rows: list[tuple[str, str, str, str]]) -> str:
     return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")
 
 
-def _set_by_process(items: list[str]) -> dict:
+def sets_by_process(items: list[str]) -> dict:
     """`--set PROCESS.key=value` items → {process: [key=value, ...]}."""
     out: dict = {}
     for item in items:
@@ -510,7 +510,7 @@ def up(path: str | Path, log_dir: str | None = None, port: int | None = None, se
     from shared.messages import EpisodeOutcome, LoopStatus
 
     dep = load_deployment(path)
-    extra = _set_by_process(sets or [])
+    extra = sets_by_process(sets or [])
     unknown = set(extra) - {p.name for p in dep.processes}
     if unknown:
         raise ValueError(f"--set names processes {sorted(unknown)} that {dep.name} does not have")

@@ -56,9 +56,9 @@ class EvalConfig:
             raise ValueError(f"success_iou must be in (0, 1], got {self.success_iou}")
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
-        from shared.deployment import _set_by_process
+        from shared.deployment import sets_by_process
 
-        _set_by_process(list(self.sets))
+        sets_by_process(list(self.sets))
 
 
 @dataclass
@@ -105,11 +105,11 @@ def episode_sets(cfg: EvalConfig, task: str, seed: int, style: str, method: str)
 def stage_configs(deployment: str, sets: list[str]):
     """The typed configs of the deployment's stages (StageConfigs), each as its process would run it: its
     config file, the deployment's `set`, then `sets` (PROCESS.key=value), on the deployment's rig."""
-    from shared.deployment import _set_by_process, effective_config, load_deployment
+    from shared.deployment import effective_config, load_deployment, sets_by_process
     from shared.pipeline.sim_loop import StageConfigs
 
     dep = load_deployment(deployment)
-    extra = _set_by_process(list(sets))
+    extra = sets_by_process(list(sets))
     unknown = set(extra) - {p.name for p in dep.processes}
     if unknown:
         raise ValueError(f"sets name processes {sorted(unknown)} that {dep.name} does not have")
