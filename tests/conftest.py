@@ -40,6 +40,17 @@ def wait_subscribed(session, *key_exprs: str, timeout_s: float = 15.0) -> bool:
             p.undeclare()
 
 
+def put_blocking(session, key: str, msg) -> None:
+    """Put one message so that it is not lost: Bus.publish lets sensor streams (frames, masks, features) drop
+    under congestion, latest wins, and a test host loaded by other jobs congests; a test that needs every one of
+    its frames blocks instead."""
+    import zenoh
+
+    from shared.codec import encode
+
+    session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+
+
 def wait_meshed(session, hub_session, timeout_s: float = 15.0) -> bool:
     """Wait until a peer `session` that connected to `hub_session` has its own link to the hub and to every
     other peer the hub has (gossip builds these links). Before that, a subscription it heard of through the

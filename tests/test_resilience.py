@@ -20,7 +20,7 @@ from shared import keys, messages
 from shared.deployment import Port, manifests
 from shared.messages import ArmCommand, FeatureMap, Goal, Heartbeat, KeypointSet, LoopStatus, RgbdFrame, Track
 from shared.node import publish_frame
-from tests.conftest import wait_for, wait_queryable, wait_subscribed
+from tests.conftest import put_blocking, wait_for, wait_queryable, wait_subscribed
 from tests.test_loop import Hub, Services, _frames, _keypoints, services  # noqa: F401 (a fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -434,12 +434,8 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
         assert wait_for(lambda: up == set(out), 30), up
         assert wait_subscribed(hub.bus.session, *[k for rig in out for k in (keys.keypoints(rig),
                                                                              keys.rgbd(rig, cams[0]))])
-        import zenoh
-
-        from shared.codec import encode
-
         def put_live(key, msg):  # frames are droppable streams: here every one must arrive, even on a loaded host
-            hub.bus.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
+            put_blocking(hub.bus.session, key, msg)
 
         t0 = 7_000_000_000
         hub.bus.publish(keys.keypoints(live_rig), _keypoints(views, segs, t0, live_rig, per_instance=8))
@@ -457,6 +453,8 @@ def test_replay_feeds_the_tracker_the_same_tracks_as_live(tmp_path, services, sy
         rec.close()
 
         def put(key, payload):  # blocks rather than drops when the link is busy: each sample goes out once
+            import zenoh
+
             hub.bus.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             if "/keypoints" in key:
                 time.sleep(0.3)  # as live: the reference before the frames

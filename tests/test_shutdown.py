@@ -21,7 +21,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import Heartbeat, InstanceMasks, KeypointSet, RgbdFrame
-from tests.conftest import free_port, wait_for, wait_subscribed
+from tests.conftest import free_port, put_blocking, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "shutdown"
@@ -126,7 +126,7 @@ def test_fusion_run_returns_soon_after_stop_mid_frame_set(synth_scene, caplog):
         assert wait_subscribed(hub.session, keys.rgbd(RIG, views[0].camera_id), keys.masks(RIG, views[0].camera_id))
         with caplog.at_level(logging.INFO, logger="d3f.fusion"):
             for key, msg in _frame_set(views, segs):
-                hub.publish(key, msg)
+                put_blocking(hub.session, key, msg)
             # Generous: beside a whole deployment on two cores the set may take a while to arrive and start.
             assert wait_for(lambda: "frame set 1 (frames 1): fusing" in caplog.text, 60)
             time.sleep(0.3)
@@ -158,7 +158,7 @@ def test_fusion_service_stops_mid_frame_set_on_sigterm(synth_scene):
         assert wait_subscribed(hub.session, keys.rgbd(RIG, views[0].camera_id),
                                keys.masks(RIG, views[0].camera_id), timeout_s=60), service.output()
         for key, msg in _frame_set(views, segs):
-            hub.publish(key, msg)
+            put_blocking(hub.session, key, msg)
         assert wait_for(lambda: service.saw("frame set 1 (frames 1): fusing"), 20), service.output()
         time.sleep(0.5)  # well inside the frame set
         assert service.proc.poll() is None and not got, "the frame set finished too soon to test a stop in it"
