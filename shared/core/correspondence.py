@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from shared.core.objective import project
+from shared.core.camera import project
 
 
 def cell_pixels(h: int, w: int, image_hw: tuple[int, int]) -> np.ndarray:
@@ -426,7 +426,7 @@ def refine_goal_camera(goal_rgb: np.ndarray, field, intrinsics: np.ndarray, worl
     exclude_xy (m, 2) (where the objects stand now). The correction is accepted when it lowers the cost and
     stays within the bounds (a calibration a few millimetres and tenths of a degree off); else the camera
     is returned as given."""
-    from shared.core.objective import project
+    from shared.core.camera import project
 
     K, T = np.asarray(intrinsics, np.float64), np.asarray(world_to_camera, np.float64)
     H, W = goal_rgb.shape[:2]
