@@ -101,19 +101,42 @@ QUICK_DESCRIPTOR_EVAL = dict(gap=30, every=8, n=1000, tol_px=20.0)  # the descri
 
 
 @pytest.fixture(scope="session")
-def seven_scenes_descriptors(seven_scenes):
+def seven_scenes_descriptors(seven_scenes, tmp_path_factory):
     """DAISY and the classical descriptor on the 7-Scenes pairs of the quick descriptor suite (every 8th pair
     30 frames apart, 1000 points each, correct within 20 px), evaluated once for the tests that read it:
-    (pairs, {name: DescriptorScores}, pose disagreement per pair)."""
+    (pairs, {name: DescriptorScores}, pose disagreement per pair). Under pytest-xdist the tests that read it
+    sit in two files, so possibly on two workers: the first to get here evaluates, the other reads its result
+    from the run's shared temporary folder."""
     from shared.perception.descriptor_eval import evaluate_pairs, seven_scenes_pairs
     from shared.perception.features import ClassicalFeatures, DaisyFeatures
 
     q = QUICK_DESCRIPTOR_EVAL
     pairs = seven_scenes_pairs(seven_scenes, gap=q["gap"])[::q["every"]]
-    scores, disagreement = evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures(),
-                                                                "classical": ClassicalFeatures()},
-                                          n=q["n"], tol_px=q["tol_px"])
-    return pairs, scores, disagreement
+
+    def evaluate():
+        return evaluate_pairs(seven_scenes, pairs, {"daisy": DaisyFeatures(), "classical": ClassicalFeatures()},
+                              n=q["n"], tol_px=q["tol_px"])
+
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return (pairs, *evaluate())
+    return (pairs, *_once_per_run(tmp_path_factory, "seven_scenes_descriptors", evaluate))
+
+
+def _once_per_run(tmp_path_factory, name: str, compute):
+    """compute()'s value, computed by one xdist worker of this run and read by the others (pickled beside
+    the workers' temporary folders, which belong to this run only)."""
+    import fcntl
+    import pickle
+
+    shared = tmp_path_factory.getbasetemp().parent
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        path = shared / f"{name}.pkl"
+        if path.exists():
+            return pickle.loads(path.read_bytes())
+        value = compute()
+        path.write_bytes(pickle.dumps(value))
+        return value
 
 
 @pytest.fixture

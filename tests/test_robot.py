@@ -126,3 +126,22 @@ def test_resampling_at_1_ms_keeps_the_checked_path_and_its_limits():
     assert np.abs(q - linear).max() < 1e-4  # on the path the safety layer checked
     assert (np.abs(dq) <= v * 1.01).all() and (np.abs(ddq) <= 2.8 * 1.1).all()
     assert np.abs(np.diff(q, axis=0) / 0.001 - dq[:-1]).max() < 0.01  # velocities match the positions
+
+
+def test_a_bent_joint_path_is_timed_within_the_acceleration_limit_the_safety_layer_checks():
+    """A TCP line's IK waypoints bend in joint space; the timing must fit what SafetyMonitor samples."""
+    from shared.robot.safety import SafetyLimits, SafetyMonitor
+    from shared.robot.trajectory import retime_path, sampled_acceleration
+
+    kin = Gen3Kinematics()
+    q0 = np.array([0.0, 0.3, 0.0, 1.6, 0.0, 1.0, 0.0])
+    # 40 waypoints: 20 mrad steps of joint 5, then a sharp turn into joint 6.
+    path = [q0 + np.r_[0, 0, 0, 0, 0.02 * k, 0, 0] for k in range(20)]
+    path += [path[-1] + np.r_[0, 0, 0, 0, 0, 0.02 * k, 0] for k in range(1, 21)]
+    limits = SafetyLimits()
+    traj = retime_path(np.array(path), kin.velocity_limits, np.full(7, limits.acceleration_rad_s2),
+                       speed_scale=0.7)
+    peak = sampled_acceleration(traj.times_s, traj.q_rad).max(0)
+    assert (peak <= 0.7 * limits.acceleration_rad_s2 + 1e-9).all(), peak
+    np.testing.assert_allclose(traj.q_rad[-1], path[-1])
+    SafetyMonitor(kin, limits).check_trajectory(traj, q0)  # raises on an over-limit tick

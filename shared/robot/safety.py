@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.robot import description as gen3
+from shared.robot.trajectory import sampled_acceleration
 
 
 class SafetyError(ValueError):
@@ -176,10 +177,7 @@ class SafetyMonitor:
             k, i = (int(v) for v in over[0])
             raise SafetyError(f"joint {i + 1} would move at {abs(vel[k, i]):.2f} rad/s at tick {k + 1}, "
                               f"limit {vmax[i]:.2f}")
-        # The arm is at rest before the first sample and holds the last one.
-        padded = np.vstack([np.zeros((1, 7)), vel, np.zeros((1, 7))])
-        tick = np.concatenate([dts[:1], (dts[:-1] + dts[1:]) / 2, dts[-1:]])
-        acc = np.diff(padded, axis=0) / tick[:, None]
+        acc = sampled_acceleration(times, q)  # the arm is at rest before the first sample and holds the last
         amax = self.limits.acceleration_rad_s2 * 1.05  # sampling a smooth profile overshoots it slightly
         over = np.argwhere(np.abs(acc) > amax)
         if len(over):

@@ -85,14 +85,33 @@ def retime_path(path_q: np.ndarray, v_max, a_max, dt_s: float = 0.01, speed_scal
     v = np.asarray(v_max, float) * speed_scale
     a = np.asarray(a_max, float) * speed_scale
     total = _duration(dq_ds, v, a)
-    n = max(2, int(np.ceil(total / dt_s)) + 1)
-    times = np.arange(n) * dt_s
-    s = _quintic(np.clip(times / total, 0, 1)) * n_seg
-    idx = np.minimum(np.floor(s).astype(int), n_seg - 1)
-    frac = (s - idx)[:, None]
-    q = path_q[idx] + frac * seg[idx]
-    q[-1] = path_q[-1]
+    for _ in range(12):
+        n = max(2, int(np.ceil(total / dt_s)) + 1)
+        times = np.arange(n) * dt_s
+        s = _quintic(np.clip(times / total, 0, 1)) * n_seg
+        idx = np.minimum(np.floor(s).astype(int), n_seg - 1)
+        frac = (s - idx)[:, None]
+        q = path_q[idx] + frac * seg[idx]
+        q[-1] = path_q[-1]
+        # The quintic bounds the path's first derivative only: where the path bends (IK waypoints of a TCP
+        # line) the sampled accelerations exceed it. They scale as 1/T², so stretch T until they fit.
+        over = float((sampled_acceleration(times, q) / a).max())
+        if over <= 1.0:
+            break
+        total *= np.sqrt(over) * 1.01
     return JointTrajectory(times, q)
+
+
+def sampled_acceleration(times_s: np.ndarray, q_rad: np.ndarray) -> np.ndarray:
+    """|acceleration| (N, 7) rad/s² of samples q_rad (N, 7) at times_s (N,) s, from rest before the first sample
+    to rest after the last (finite differences of the segment velocities): what the safety layer checks."""
+    if len(q_rad) < 2:
+        return np.zeros((1, q_rad.shape[1]))
+    dts = np.diff(times_s)
+    vel = np.diff(q_rad, axis=0) / dts[:, None]
+    padded = np.vstack([np.zeros((1, q_rad.shape[1])), vel, np.zeros((1, q_rad.shape[1]))])
+    tick = np.concatenate([dts[:1], (dts[:-1] + dts[1:]) / 2, dts[-1:]])
+    return np.abs(np.diff(padded, axis=0) / tick[:, None])
 
 
 def interpolate_poses(start: np.ndarray, goal: np.ndarray, step_m: float = 0.005,
