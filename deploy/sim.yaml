@@ -29,7 +29,10 @@ processes:
     service: fusion
     config: deploy/services/fusion.yaml
     # 60 keypoints per instance: fewer leave thin objects (a fork) short of their silhouette in the goal.
-    set: [per_instance=60, features=bus]
+    # The simulated tasks put object centres up to 0.3 m either side of the table's middle, and a shoe or a
+    # fork reaches 12 cm from its centre: the box must hold all of it, or the cut-off part slides the
+    # registration along the object.
+    set: [per_instance=60, features=bus, 'bounds=[-0.45, 0.4, -0.45, 0.45, 0.0, 0.2]']
   tracker:
     service: tracker
     config: deploy/services/tracker.yaml

@@ -366,13 +366,18 @@ def test_planner_loop_sends_each_action_as_arm_commands_and_replans_from_fresh_t
     np.testing.assert_allclose(loop.mount.to_world(descend.pose), grasp, atol=1e-9)  # sent in the base frame
     np.testing.assert_allclose(loop.mount.to_world(io.sent[6].pose), place, atol=1e-9)
     assert io.sent[3].gripper_opening_m == 0.0 and io.sent[7].gripper_opening_m > 0.0
+    # Descend, lift, descend to the place and retreat with the part at contact speed; approach and transfer not.
+    scales = [c.max_velocity_scale for c in io.sent[:9] if c.kind == "cartesian_pose"]
+    assert scales == [1.0, 0.35, 0.35, 1.0, 0.35, 0.35], scales
     np.testing.assert_array_equal(io.sent[9].joint_positions, np.zeros(7))  # home: where the arm started
     assert [s.state for s in io.statuses][-1] == "limit" and len(io.plans) == 3
 
 
-def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypatch):
-    """Instance 1 stays 10 px from its goal whatever the arm does: after two corrections that do not lower its
-    error it is left where it is (its keypoints weigh nothing in the cost), instance 2 still counts."""
+@pytest.mark.parametrize("off_px, left", [(6.0, True), (12.0, False)])
+def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypatch, off_px, left):
+    """Instance 1 stays off_px from its goal whatever the arm does. Near its goal (within correction_px, 8 px)
+    it is left where it is after two corrections that do not lower its error (its keypoints weigh nothing in
+    the cost), instance 2 still counts; 12 px off it is corrected until the budget is spent."""
     from shared.core.objective import ReprojectionCost, project
     from shared.pipeline.planner import ClosedLoop, GoalModel, PlannerServiceConfig
 
@@ -385,11 +390,11 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     label_map[:, 32:] = 7
     goal = dataclasses.replace(goal, label_map=label_map)
 
-    def ten_px_off(self, tr, priors=None):
-        uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0] + [10.0, 0.0]
+    def px_off(self, tr, priors=None):
+        uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0] + [off_px, 0.0]
         return ReprojectionCost(self.intrinsics, self.world_to_camera, uv, np.ones(len(uv)), self.goal.image.shape[:2])
 
-    monkeypatch.setattr(GoalModel, "cost", ten_px_off)
+    monkeypatch.setattr(GoalModel, "cost", px_off)
     io = ScriptedIO(track, goal)
     loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=4, settle_s=0.0, gripper_wait_s=0.01), io)
     weights = []
@@ -400,10 +405,14 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
 
     loop.planner.plan = plan
     final = loop.run()
-    assert final.state == "limit"
+    assert final.state == "limit" and len(weights) == 5, weights
     assert weights[:2] == [(1.0, 1.0), (1.0, 1.0)]  # one correction that did not help: still counted
-    assert all(w == (0.0, 1.0) for w in weights[2:]) and len(weights) == 5, weights
-    assert loop.set_aside == {5}  # by its goal id (here the producers' id), which survives re-initialisations
+    if left:
+        assert all(w == (0.0, 1.0) for w in weights[2:]), weights
+        assert loop.set_aside == {5}  # by its goal id (here the producers' id), which survives re-initialisations
+    else:
+        assert all(w == (1.0, 1.0) for w in weights), weights
+        assert loop.set_aside == set()
 
 
 def test_planner_loop_pushes_an_instance_its_picks_do_not_move():

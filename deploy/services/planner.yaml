@@ -21,6 +21,7 @@ limits:                   # the arm service's safety limits (deploy/services/arm
   table_z_m: 0.0
   table_clearance_m: 0.005
 velocity_scale: 1.0       # of the arm service's own speed_scale and limits
+contact_velocity_scale: 0.35  # ... times this where the fingers touch or hold the part (descend, lift, push)
 motion_timeout_s: 60
 track_timeout_s: 60
 bus:

@@ -61,10 +61,12 @@ class PlannerServiceConfig:
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     frames_timeout_s: float = 10.0
     mu: float = DEFAULT_MU_M  # truncation (m) of the field the refinement reads the table's colour from (as fusion's)
-    # An instance that is already near its goal (RMS below correction_px) and whose corrections do not lower
-    # its error by a fifth set_aside_after times is left where it is (its error no longer counts); 0: never.
+    # An instance near its goal (RMS at most correction_px before and after a correction) whose corrections
+    # do not lower its error by a fifth set_aside_after times is left where it is (its error no longer
+    # counts); 0: never. Farther off it is corrected again, whatever the last correction did: an object a
+    # centimetre off its goal overlaps its goal mask by well under 0.8.
     set_aside_after: int = 2
-    correction_px: float = 30.0
+    correction_px: float = 8.0
     # Picks of an instance that do not move it (its tracked centroid moves less than a third of what the plan
     # meant) before it is pushed instead; pushes of it that keep failing as often: it is set aside.
     grasp_retries: int = 2
@@ -76,7 +78,10 @@ class PlannerServiceConfig:
     base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     limits: dict = dataclasses.field(default_factory=dict)  # SafetyLimits fields (as the arm service's)
     home_joints_rad: list = dataclasses.field(default_factory=list)  # []: where the arm was at the start
-    velocity_scale: float = 1.0  # ArmCommand.max_velocity_scale of every motion
+    velocity_scale: float = 1.0  # ArmCommand.max_velocity_scale of the free motions (approach, transfer, home)
+    # ... and this fraction of it where the fingers touch or hold a part (descents, lifts, pushes, retreats):
+    # a part lifted or pushed fast slips and turns in the fingers and lands centimetres off.
+    contact_velocity_scale: float = 0.35
     gripper_wait_s: float = 0.8  # the fingers' travel after a gripper command
     settle_s: float = 0.5  # after coming home, before the scene counts as settled
     motion_timeout_s: float = 60.0
@@ -101,8 +106,9 @@ class PlannerServiceConfig:
         ArmMount(self.base_xyz_m, self.base_rpy_rad)
         if self.home_joints_rad and len(self.home_joints_rad) != 7:
             raise ValueError(f"home_joints_rad: 7 joint angles (rad) or [], got {self.home_joints_rad}")
-        if not 0 < self.velocity_scale <= 1:
-            raise ValueError(f"velocity_scale must be in (0, 1], got {self.velocity_scale}")
+        if not (0 < self.velocity_scale <= 1 and 0 < self.contact_velocity_scale <= 1):
+            raise ValueError(f"velocity_scale and contact_velocity_scale must be in (0, 1], got "
+                             f"{self.velocity_scale}, {self.contact_velocity_scale}")
         if self.max_actions < 0 or self.goal_stride < 1:
             raise ValueError("max_actions must be ≥ 0 and goal_stride ≥ 1")
         if self.feature_weight < 0:
@@ -162,13 +168,14 @@ class ActionFailed(Exception):
 @dataclasses.dataclass
 class Step:
     """One arm command of an action: kind "pose" (TCP pose (4, 4) in the arm base frame), "gripper"
-    (opening m) or "joints" (7,) rad."""
+    (opening m) or "joints" (7,) rad; `contact`: a motion near or with the part, at contact_velocity_scale."""
 
     kind: str
     label: str
     pose: np.ndarray | None = None
     opening_m: float = 0.0
     joints: np.ndarray | None = None
+    contact: bool = False
 
 
 class GoalModel:
@@ -385,22 +392,24 @@ class ClosedLoop:
             # Only as wide as the planner checked the fingers clear the neighbours at.
             opening = float(plan.openings[0]) if len(plan.openings) and plan.openings[0] > 0 else OPEN_M
             steps = [Step("gripper", "open", opening_m=opening), Step("pose", "approach", base(pre)),
-                     Step("pose", "descend", base(grasp)), Step("gripper", "close", opening_m=CLOSED_M),
-                     Step("pose", "lift", base(lift)), Step("pose", "move", base(pre_place)),
-                     Step("pose", "descend_place", base(place)), Step("gripper", "release", opening_m=opening),
-                     Step("pose", "retreat", base(retreat))]
+                     Step("pose", "descend", base(grasp), contact=True),
+                     Step("gripper", "close", opening_m=CLOSED_M), Step("pose", "lift", base(lift), contact=True),
+                     Step("pose", "move", base(pre_place)),
+                     Step("pose", "descend_place", base(place), contact=True),
+                     Step("gripper", "release", opening_m=opening),
+                     Step("pose", "retreat", base(retreat), contact=True)]
         else:
             approach, start, end, retreat = self.planner.push_poses(first, second)
             steps = [Step("gripper", "close", opening_m=CLOSED_M), Step("pose", "approach", base(approach)),
-                     Step("pose", "descend", base(start)), Step("pose", "push", base(end)),
-                     Step("pose", "retreat", base(retreat))]
+                     Step("pose", "descend", base(start), contact=True), Step("pose", "push", base(end), contact=True),
+                     Step("pose", "retreat", base(retreat), contact=True)]
         return steps + [Step("joints", "home", joints=self.home.copy())]
 
     def _command(self, step: Step) -> ArmCommand:
         self._cmd_seq += 1
+        scale = self.cfg.velocity_scale * (self.cfg.contact_velocity_scale if step.contact else 1.0)
         kw = dict(rig=self.cfg.rig, seq=self._cmd_seq, stamp_ns=self.io.now_ns(), arm_id=self.cfg.arm_id,
-                  source=f"planner: action {self.executed + 1} {step.label}",
-                  max_velocity_scale=self.cfg.velocity_scale)
+                  source=f"planner: action {self.executed + 1} {step.label}", max_velocity_scale=scale)
         if step.kind == "pose":
             return ArmCommand(kind="cartesian_pose", pose=np.asarray(step.pose, np.float64), **kw)
         if step.kind == "joints":
@@ -589,7 +598,7 @@ class ClosedLoop:
             return
         self._misses[src] = 0
         rms_now = float(np.sqrt(per.get(k, (0.0, 0.0))[0]))
-        if self.cfg.set_aside_after > 0 and last["rms_px"] <= self.cfg.correction_px and \
+        if self.cfg.set_aside_after > 0 and max(last["rms_px"], rms_now) <= self.cfg.correction_px and \
                 rms_now > 0.8 * last["rms_px"]:
             self._stalls[src] = self._stalls.get(src, 0) + 1
             if self._stalls[src] >= self.cfg.set_aside_after and src not in self.set_aside:
