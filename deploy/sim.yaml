@@ -45,7 +45,10 @@ processes:
     service: arm
     config: deploy/services/arm.yaml
     # The sim may take a while to build its world on a loaded machine: the arm waits for its first state.
-    # States that a busy host delays arrive in bursts (each is compared with one at least 50 ms older,
-    # limits.state_window_s) and with uneven delays: the slack covers about 60 ms of delay at full speed. At
-    # 0.7 of the speed limits the simulated wrist lags its target by less than the 0.35 rad it may.
-    set: [speed_scale=0.7, backend.wait_s=60, limits.state_slack_rad=0.08]
+    # States that a busy host delays arrive in bursts and with uneven delays. Each is compared with one that
+    # arrived at least limits.state_window_s earlier: over 0.25 s, and with the slack, a sample held up ~0.3 s
+    # longer than the one before it still reads as a motion the arm can make at 0.7 of the speed limits (over
+    # 50 ms, ~0.15 s: a deployment beside two other jobs latched false state faults). Jumps no arm makes are
+    # still caught, and the tracking error bounds the rest. At 0.7 of the speed limits the simulated wrist
+    # lags its target by less than the 0.35 rad it may.
+    set: [speed_scale=0.7, backend.wait_s=60, limits.state_slack_rad=0.08, limits.state_window_s=0.25]
