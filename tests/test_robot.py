@@ -25,8 +25,10 @@ def test_zero_pose_matches_kinova_published_height(kin):
 
 
 def test_limits_from_the_description(kin):
-    assert kin.upper[1] == pytest.approx(2.41) and kin.upper[3] == pytest.approx(2.66)
-    assert kin.upper[5] == pytest.approx(2.23) and kin.upper[0] >= 50
+    # The Gen3 user guide's limits (ros_kortex: "Fix joint limits pertaining to Gen3 Manuals").
+    assert kin.upper[1] == pytest.approx(2.24) and kin.upper[3] == pytest.approx(2.57)
+    assert kin.upper[5] == pytest.approx(2.09) and kin.upper[0] >= 50
+    np.testing.assert_allclose(kin.lower, -kin.upper)
     np.testing.assert_allclose(kin.velocity_limits, [1.3963] * 4 + [1.2218] * 3)
     # Link masses, shoulder to bracelet (the bracelet body also carries the flange and gripper, fixed to it).
     masses = [kin.model.inertias[i].mass for i in range(1, 8)]

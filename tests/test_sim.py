@@ -186,8 +186,8 @@ def test_refused_commands_never_move_the_arm(arm_world):
     ctl = ArmController(SimWorldArm(world), kin)
     q = world.arm_state().q_rad
     bad_limit = q.copy()
-    bad_limit[1] = 2.5  # beyond joint 2's ±2.41
-    _refuse(ctl, world, lambda: ctl.move_joints(bad_limit), r"^joint 2 target 2\.500 rad outside \[-2\.410, 2\.410\]$")
+    bad_limit[1] = 2.3  # beyond joint 2's ±2.24
+    _refuse(ctl, world, lambda: ctl.move_joints(bad_limit), r"^joint 2 target 2\.300 rad outside \[-2\.240, 2\.240\]$")
     _refuse(ctl, world, lambda: ctl.move_joints(np.full(7, np.nan)), "^joint target contains NaN or inf$")
     too_fast = q.copy()
     too_fast[0] += 0.1  # 10 rad/s over 10 ms

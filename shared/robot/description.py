@@ -29,8 +29,17 @@ JOINT_ORIGINS = [
 ]
 FLANGE_ORIGIN = ((0.0, 0.0, -0.061525), (PI, 0.0, 0.0))
 UNLIMITED_RAD = 100.0
-POSITION_LIMITS_RAD = [None, 2.41, None, 2.66, None, 2.23, None]  # None: unlimited turns
+# Kinova's published limits, the one source for the URDF (hence IK and the simulator), the safety layer, the
+# Kortex backend and its test double. Positions: the Gen3 user guide's ±2.24 / ±2.57 / ±2.09 rad for joints
+# 2 / 4 / 6 (as ros_kortex's gen3_macro.xacro has them since "Fix joint limits pertaining to Gen3 Manuals";
+# older descriptions said 2.41 / 2.66 / 2.23). Velocities: the URDF's 80°/s (joints 1-4) and 70°/s (5-7).
+# Accelerations: the hard limits of Kinova's MoveIt configuration (hard_joint_limits.yaml).
+POSITION_LIMITS_RAD = [None, 2.24, None, 2.57, None, 2.09, None]  # None: unlimited turns
 VELOCITY_LIMITS_RAD_S = [1.3963] * 4 + [1.2218] * 3
+ACCELERATION_LIMITS_RAD_S2 = [4.94] * 4 + [9.5] * 3
+# What the arm accepts in a pre-computed joint trajectory (PlayPreComputedJointTrajectory), per joint: Kinova
+# documents 50°/s as its hard velocity limit (matlab_kortex, precomputed_joint_trajectories.md).
+PRECOMPUTED_SPEED_LIMIT_RAD_S = math.radians(50.0)
 EFFORT_LIMITS_NM = [39.0] * 4 + [9.0] * 3
 LINK_MASSES_KG = [1.377, 1.164, 1.164, 0.930, 0.678, 0.678, 0.500]  # shoulder … bracelet
 BASE_MASS_KG = 1.697

@@ -65,7 +65,7 @@
   <joint name="joint_2" type="revolute">
     <parent link="shoulder_link"/><child link="half_arm_1_link"/>
     <origin xyz="0.0 0.005375 -0.12838" rpy="1.5707963267948966 0.0 0.0"/><axis xyz="0 0 1"/>
-    <limit lower="-2.41" upper="2.41" effort="39" velocity="1.3963"/>
+    <limit lower="-2.24" upper="2.24" effort="39" velocity="1.3963"/>
   </joint>
   <joint name="joint_3" type="revolute">
     <parent link="half_arm_1_link"/><child link="half_arm_2_link"/>
@@ -75,7 +75,7 @@
   <joint name="joint_4" type="revolute">
     <parent link="half_arm_2_link"/><child link="forearm_link"/>
     <origin xyz="0.0 0.006375 -0.21038" rpy="1.5707963267948966 0.0 0.0"/><axis xyz="0 0 1"/>
-    <limit lower="-2.66" upper="2.66" effort="39" velocity="1.3963"/>
+    <limit lower="-2.57" upper="2.57" effort="39" velocity="1.3963"/>
   </joint>
   <joint name="joint_5" type="revolute">
     <parent link="forearm_link"/><child link="spherical_wrist_1_link"/>
@@ -85,7 +85,7 @@
   <joint name="joint_6" type="revolute">
     <parent link="spherical_wrist_1_link"/><child link="spherical_wrist_2_link"/>
     <origin xyz="0.0 0.00017505 -0.10593" rpy="1.5707963267948966 0.0 0.0"/><axis xyz="0 0 1"/>
-    <limit lower="-2.23" upper="2.23" effort="9" velocity="1.2218"/>
+    <limit lower="-2.09" upper="2.09" effort="9" velocity="1.2218"/>
   </joint>
   <joint name="joint_7" type="revolute">
     <parent link="spherical_wrist_2_link"/><child link="bracelet_link"/>
