@@ -1,20 +1,35 @@
 """The simulated Gen3 behind the fake kortex_api: a strict firmware model for tests.
 
-What it models, as the real arm behaves (per Kinova's documentation and examples):
+What it models, as the real arm behaves (per Kinova's documentation and examples), as strictly as the arm:
+- Limits: the Gen3's (shared/robot/description.py, the one source): joints 2/4/6 within ±2.24/±2.57/±2.09
+  rad, joint speeds within 80°/s (joints 1-4) and 70°/s (5-7), and in a pre-computed trajectory within 50°/s
+  and the hard accelerations 4.94 rad/s² (1-4) and 9.5 rad/s² (5-7). `web_app_limits_deg` tightens the
+  position limits as joint limits set in Kinova's Web App would. Floats are float32, as on the wire.
 - Joint speeds (deg/s) from SendJointSpeedsCommand are integrated until Stop, another command or an e-stop;
   their `duration` is ignored. Positions are reported in degrees modulo 360 (0…360), velocities in deg/s.
-- PlayPreComputedJointTrajectory: validated (position continuity mode, 1 ms steps from 0, ≤ 30 000 samples,
-  7 angles a sample, speeds within the joint limits), then PREPROCESS_START/END, ACTION_START, played, and
-  ACTION_END; the first sample must match the arm's position (modulo 360) or it aborts with
-  CONTROL_WRONG_STARTING_POINT; Stop aborts it (CONTROL_MANUAL_STOP). Notifications come from their own thread.
+- PlayPreComputedJointTrajectory: the upload takes its time on the link (`link_bytes_per_s`), then it is
+  validated (`validate_s` + `validate_s_per_point`): position continuity mode, sample k at k ms (as float32
+  holds it), at most 30 000 samples, 7 angles, speeds and accelerations a sample, the angles' own speed, the
+  message's speeds and accelerations and the positions within the limits above, and some motion (a
+  trajectory that stays where the arm is is refused with JOINT_NO_MOTION); then PREPROCESS_START/END,
+  ACTION_START, played, and ACTION_END. The first sample must match the arm's position (modulo 360) or it
+  aborts with CONTROL_WRONG_STARTING_POINT. Once ACTION_START came, Stop aborts it (CONTROL_MANUAL_STOP);
+  before, while it is validated, neither Stop nor a speed command cancels it: it starts all the same (only
+  an e-stop or a fault does). Notifications come from their own thread.
 - ApplyEmergencyStop halts and leaves the arm in fault (ARMSTATE_IN_FAULT, EMERGENCY_STOP_ACTIVATED) until
-  ClearFaults; a pressed hardware e-stop (`press_hardware_estop`) keeps it in fault even then.
+  ClearFaults; a pressed hardware e-stop (`press_hardware_estop`) keeps it in fault even then. After
+  ClearFaults the fault bits are gone at once, but the arm takes `ready_after_clear_s` to be ready again: its
+  state is ARMSTATE_INITIALIZATION meanwhile and motion commands are refused (ROBOT_NOT_READY).
 - Motion commands are refused outside single-level servoing (WRONG_SERVOING_MODE) and in fault; Stop with
   nothing moving is refused (ROBOT_NOT_MOVING). Every call needs an open session on its router; sessions check
-  the credentials. The TCP port is 10000, the UDP port 10001.
+  the credentials and keep themselves alive from a thread of their own (`keepalive_s`), which writes on the
+  transport too. The TCP port is 10000, the UDP port 10001. Errors are KServerException built from the
+  answer's frame; a call without an answer in its timeout raises concurrent.futures.TimeoutError.
+- The TCP stream: a frame is written in one `send`; a second `send` on the same transport while a frame is
+  on the wire interleaves the two (recorded in `interleaved`, and both frames are lost: KClientException).
 - Test hooks: `delay(method, s)` (longer than the call's timeout → TimeoutError, the request lost),
   `fail(method, exc, times)`, `link_down("udp"|"tcp")`, `freeze_feedback()` (the same frame again),
-  `inject_fault(...)`, and `calls`: every call with its time, channel and timeout.
+  `inject_fault(...)`, and `calls`: every call with its time (when its frame arrived), channel and timeout.
 - Its own clock (`clock`, a `FakeClock`): the firmware's motions, the calls' times and the calls' delays run
   on it. Hand the same clock to the backend under test (`KortexArm(clock=...)`) and read it in the tests:
   durations are then measured as the firmware and the backend saw them, not on the wall.
@@ -22,6 +37,7 @@ What it models, as the real arm behaves (per Kinova's documentation and examples
 
 from __future__ import annotations
 
+import concurrent.futures
 import heapq
 import threading
 import time
@@ -29,10 +45,45 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.robot import description as gen3
+
 _REGISTRY: dict[str, "FakeGen3"] = {}
-VLIM_DEG_S = np.array([80.0] * 4 + [70.0] * 3)  # the Gen3's joint speed limits
-LIMITED = np.array([False, True, False, True, False, True, False])
-LIMIT_DEG = np.array([0, 138.0, 0, 152.0, 0, 128.0, 0])
+VLIM_DEG_S = np.degrees(gen3.VELOCITY_LIMITS_RAD_S)  # the Gen3's joint speed limits
+PRECOMPUTED_VLIM_DEG_S = np.degrees(np.full(7, gen3.PRECOMPUTED_SPEED_LIMIT_RAD_S))
+PRECOMPUTED_ALIM_DEG_S2 = np.degrees(gen3.ACCELERATION_LIMITS_RAD_S2)
+LIMITED = np.array([lim is not None for lim in gen3.POSITION_LIMITS_RAD])
+LIMIT_DEG = np.degrees([lim or 0.0 for lim in gen3.POSITION_LIMITS_RAD])
+MAX_POINTS = 30000  # a pre-computed trajectory: at most 30 s of 1 ms samples
+NO_MOTION_DEG = 1e-3  # a trajectory moving no joint further than this from its first sample does not move
+ELEMENT_BYTES = 3 * 7 * 5 + 9  # one encoded pre-computed sample, about (for the upload's time on the link)
+FRAME_BYTES = 64  # any other frame
+
+
+def server_error(sub: str, text: str = "", code: str = "ERROR_DEVICE"):
+    """The KServerException the arm's answer raises: built from a frame whose payload is the error."""
+    from kortex_api.autogen.messages import Errors_pb2, Frame_pb2
+    from kortex_api.Exceptions.KServerException import KServerException
+
+    err = Frame_pb2.Error(error_code=getattr(Errors_pb2, code), error_sub_code=getattr(Errors_pb2, sub),
+                          error_sub_string=text)
+    frame = Frame_pb2.Frame(payload=err.SerializeToString())
+    return KServerException(frame)
+
+
+def call_timeout():
+    """What the real API raises when no answer came within a call's timeout: the future's TimeoutError,
+    without a message."""
+    return concurrent.futures.TimeoutError()
+
+
+class WireFrame:
+    """What RouterClient writes on a transport: a method's request, and about how many bytes it takes."""
+
+    def __init__(self, method: str, payload):
+        self.method = method
+        n = len(payload.trajectory_elements) if method == "PlayPreComputedJointTrajectory" else 0
+        self.size = FRAME_BYTES + n * ELEMENT_BYTES
+        self.lost = False
 
 
 class FakeClock:
@@ -96,6 +147,14 @@ class Call:
 
 
 @dataclass
+class Interleaved:
+    t: float
+    channel: str
+    on_wire: str  # the method whose frame was being written
+    method: str  # the one written over it
+
+
+@dataclass
 class _Trajectory:
     start_t: float
     times: np.ndarray
@@ -103,6 +162,9 @@ class _Trajectory:
     q0: np.ndarray  # the arm's continuous angles (deg) when it started
     identifier: int
     checked_start: bool = False
+
+    def started(self, now: float) -> bool:
+        return now >= self.start_t
 
 
 @dataclass(order=True)
@@ -118,7 +180,9 @@ class _Event:
 class FakeGen3:
     def __init__(self, ip: str = "192.0.2.10", username: str = "operator", password: str = "not-the-default",
                  actuators: int = 7, q_deg=None, gripper: bool = True, firmware=(2, 5, 2),
-                 servoing: str = "LOW_LEVEL_SERVOING", clock: FakeClock | None = None):
+                 servoing: str = "LOW_LEVEL_SERVOING", clock: FakeClock | None = None,
+                 link_bytes_per_s: float = 125e6, validate_s: float = 0.005, validate_s_per_point: float = 1e-6,
+                 ready_after_clear_s: float = 0.03, keepalive_s: float = 0.02, web_app_limits_deg=None):
         from kortex_api.autogen.messages import Base_pb2
 
         self._own_clock = clock is None
@@ -126,6 +190,18 @@ class FakeGen3:
         self.ip, self._username, self._password = ip, username, password
         self.actuators, self.gripper, self.firmware = actuators, gripper, firmware
         self.servoing_mode = getattr(Base_pb2, servoing)
+        self.link_bytes_per_s = float(link_bytes_per_s)
+        self.validate_s, self.validate_s_per_point = float(validate_s), float(validate_s_per_point)
+        self.ready_after_clear_s = float(ready_after_clear_s)
+        self.keepalive_s = float(keepalive_s)
+        # Joint limits set in the Web App (deg, per joint, None: the arm's own), tighter than the arm's.
+        self.web_app_limits_deg = list(web_app_limits_deg) if web_app_limits_deg is not None else [None] * 7
+        self.ready_at = 0.0  # after ClearFaults: not ready before this time
+        self.no_motion_deg = NO_MOTION_DEG
+        self.interleaved: list[Interleaved] = []
+        self.keepalives = 0
+        self._on_wire: dict = {}  # transport → the frame being written on it
+        self._wire_lock = threading.Lock()
         self.q = np.array(q_deg if q_deg is not None else [0.0, 20.0, 180.0, -120.0, 0.0, -60.0, 90.0], float)
         self.v = np.zeros(7)  # commanded joint speeds, deg/s
         self.traj: _Trajectory | None = None
@@ -238,10 +314,35 @@ class FakeGen3:
         return len(self.transports)
 
     def _server_error(self, sub: str, text: str = ""):
-        from kortex_api.autogen.messages import Errors_pb2
-        from kortex_api.Exceptions.KServerException import KServerException
+        return server_error(sub, text)
 
-        return KServerException(Errors_pb2.ERROR_DEVICE, getattr(Errors_pb2, sub), text)
+    def transmit(self, transport, frame: WireFrame) -> None:
+        """One frame on the transport, for as long as its bytes take on the link. On the TCP stream a frame
+        written while another is on the wire interleaves with it: both are lost."""
+        from kortex_api.Exceptions.KClientException import KClientException
+
+        stream = transport._kind == "tcp"
+        with self._wire_lock:
+            other = self._on_wire.get(transport) if stream else None
+            if other is not None:
+                self.interleaved.append(Interleaved(self.clock(), transport._kind, other.method, frame.method))
+                other.lost = True
+                raise KClientException(f"{frame.method}: its frame was written into the middle of "
+                                       f"{other.method}'s on the TCP stream")
+            if stream:
+                self._on_wire[transport] = frame
+            if frame.method == "KeepAlive":
+                self.keepalives += 1
+        try:
+            seconds = frame.size / self.link_bytes_per_s
+            if seconds > 1e-4:
+                self.clock.sleep(seconds)
+        finally:
+            if stream:
+                with self._wire_lock:
+                    self._on_wire.pop(transport, None)
+        if frame.lost:
+            raise KClientException(f"{frame.method}: another frame was written into the middle of its own")
 
     def handle(self, router, method: str, payload, options, device_id: int):
         channel = router.transport._kind
@@ -254,12 +355,12 @@ class FakeGen3:
         self.calls.append(Call(self.clock(), channel, method, options.timeout_ms, detail))
         if channel in self.down:
             self.clock.sleep(timeout_s)
-            raise TimeoutError(f"{method}: no answer within {options.timeout_ms} ms")
+            raise call_timeout()
         delay = self.delays.get(method, 0.0)
         if delay:
             if delay > timeout_s:
                 self.clock.sleep(timeout_s)
-                raise TimeoutError(f"{method}: no answer within {options.timeout_ms} ms")
+                raise call_timeout()
             self.clock.sleep(delay)
         queue = self.failures.get(method)
         if queue:
@@ -286,18 +387,28 @@ class FakeGen3:
             raise self._server_error("ROBOT_IN_FAULT")
         if self.servoing_mode != Base_pb2.SINGLE_LEVEL_SERVOING:
             raise self._server_error("WRONG_SERVOING_MODE", "motion commands need single-level servoing")
+        if self.clock() < self.ready_at:
+            raise self._server_error("ROBOT_NOT_READY", "the arm is not ready yet after ClearFaults")
+
+    def _position_limits_deg(self) -> tuple[np.ndarray, np.ndarray]:
+        """(limited (7,) bool, limit (7,) deg): the arm's own, tightened by the Web App's where set."""
+        limited, limit = LIMITED.copy(), LIMIT_DEG.copy()
+        for j, web in enumerate(self.web_app_limits_deg):
+            if web is not None:
+                limited[j] = True
+                limit[j] = min(limit[j], float(web)) if LIMITED[j] else float(web)
+        return limited, limit
 
     def _advance(self) -> None:
         now = self.clock()
         dt = now - self.t_last
         self.t_last = now
         tr = self.traj
-        if tr is not None:
+        if tr is not None and tr.started(now):
             t = now - tr.start_t
-            if t < 0:
-                return
             if not tr.checked_start:
                 tr.checked_start = True
+                self.v = np.zeros(7)  # the trajectory takes over from any speed command
                 if np.abs(wrap180(tr.angles[0] - self.q)).max() > 0.2:
                     self.traj = None
                     self._drop_events(tr.identifier)
@@ -313,14 +424,15 @@ class FakeGen3:
             return
         if np.any(self.v):
             self.q = self.q + self.v * dt
-            hit = LIMITED & (np.abs(self.q) > LIMIT_DEG)
+            limited, limit = self._position_limits_deg()
+            hit = limited & (np.abs(self.q) > limit)
             if hit.any():  # the firmware stops a joint at its limit
-                self.q = np.where(hit, np.sign(self.q) * LIMIT_DEG, self.q)
+                self.q = np.where(hit, np.sign(self.q) * limit, self.q)
                 self.v = np.where(hit, 0.0, self.v)
 
     def _velocity(self) -> np.ndarray:
         tr = self.traj
-        if tr is not None:
+        if tr is not None and tr.started(self.clock()):
             t = self.clock() - tr.start_t
             k = int(np.searchsorted(tr.times, t, side="right")) - 1
             if 0 <= k < len(tr.times) - 1:
@@ -328,12 +440,15 @@ class FakeGen3:
             return np.zeros(7)
         return self.v.copy()
 
-    def _halt(self, abort: bool) -> bool:
-        """Stop everything; True if something was moving."""
-        was = bool(np.any(self.v)) or self.traj is not None
+    def _halt(self, abort: bool, pending: bool = True) -> bool:
+        """Stop everything; True if something was moving. A trajectory still being validated (before its
+        ACTION_START) is cancelled only with `pending` (an e-stop, a fault), not by Stop."""
+        tr = self.traj
+        started = tr is not None and tr.started(self.clock())
+        was = bool(np.any(self.v)) or started
         self.v = np.zeros(7)
-        if self.traj is not None:
-            ident = self.traj.identifier
+        if tr is not None and (started or pending):
+            ident = tr.identifier
             self.traj = None
             self._drop_events(ident)
             if abort:
@@ -385,10 +500,7 @@ class FakeGen3:
         self.frame_id += 1
         fb = BaseCyclic_pb2.Feedback()
         fb.frame_id = self.frame_id & 0xFFFF
-        fb.base.active_state = (Common_pb2.ARMSTATE_IN_FAULT if self._faulted() else
-                                Common_pb2.ARMSTATE_SERVOING_READY
-                                if self.servoing_mode == Base_pb2.SINGLE_LEVEL_SERVOING
-                                else Common_pb2.ARMSTATE_SERVOING_LOW_LEVEL)
+        fb.base.active_state = self._frame_state()
         bank = self.injected_base_faults
         if self.estop_applied:
             bank |= Base_pb2.EMERGENCY_STOP_ACTIVATED
@@ -449,6 +561,8 @@ class FakeGen3:
 
         if self._faulted():
             return Common_pb2.ARMSTATE_IN_FAULT
+        if self.clock() < self.ready_at:
+            return Common_pb2.ARMSTATE_INITIALIZATION
         return (Common_pb2.ARMSTATE_SERVOING_READY if self.servoing_mode == Base_pb2.SINGLE_LEVEL_SERVOING
                 else Common_pb2.ARMSTATE_SERVOING_LOW_LEVEL)
 
@@ -475,7 +589,7 @@ class FakeGen3:
             if abs(js.value) > VLIM_DEG_S[js.joint_identifier] * 1.001:
                 raise self._server_error("INVALID_PARAM", f"joint {js.joint_identifier} speed {js.value} deg/s")
             v[js.joint_identifier] = js.value
-        if self.traj is not None:  # a new action preempts the trajectory
+        if self.traj is not None and self.traj.started(self.clock()):  # a new action preempts the trajectory
             self._halt(abort=True)
         self.v = v  # persists until Stop: `duration` is not implemented
 
@@ -493,7 +607,7 @@ class FakeGen3:
         self.gripper_closed = value
 
     def _m_Stop(self, router, _):
-        if not self._halt(abort=True):
+        if not self._halt(abort=True, pending=False):
             raise self._server_error("ROBOT_NOT_MOVING")
 
     def _m_ApplyEmergencyStop(self, router, _):
@@ -501,6 +615,8 @@ class FakeGen3:
         self.estop_applied = True
 
     def _m_ClearFaults(self, router, _):
+        if self._faulted():
+            self.ready_at = self.clock() + self.ready_after_clear_s
         self.estop_applied = False
         self.injected_base_faults = 0
         self.actuator_faults.clear()
@@ -513,17 +629,16 @@ class FakeGen3:
             report.CopyFrom(self._report)
         return report
 
-    def _reject(self, identifier: int, error_type: str, index: int, value: float, lo: float, hi: float,
-                text: str) -> None:
+    def _reject(self, identifier: int, validated_at: float, error_type: str, index: int, value: float, lo: float,
+                hi: float, text: str) -> None:
         from kortex_api.autogen.messages import Base_pb2
 
         self._report = Base_pb2.TrajectoryErrorReport()
         e = self._report.trajectory_error_elements.add()
         e.error_type = getattr(Base_pb2, error_type)
         e.index, e.error_value, e.min_value, e.max_value, e.message = index, value, lo, hi, text
-        now = self.clock()
-        self._emit(now, "ACTION_PREPROCESS_START", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
-        self._emit(now + 0.002, "ACTION_PREPROCESS_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
+        self._emit(self.clock(), "ACTION_PREPROCESS_START", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
+        self._emit(validated_at, "ACTION_PREPROCESS_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", identifier)
 
     def _m_PlayPreComputedJointTrajectory(self, router, traj):
         from kortex_api.autogen.messages import Base_pb2
@@ -534,41 +649,59 @@ class FakeGen3:
         ident = self._next_id
         self._next_id += 1
         elements = list(traj.trajectory_elements)
+        n = len(elements)
+        done = self.clock() + self.validate_s + self.validate_s_per_point * n  # when validation ends
+
+        def reject(*args):
+            return self._reject(ident, done, *args)
+
         if traj.mode != Base_pb2.TRAJECTORY_CONTINUITY_MODE_POSITION:
-            return self._reject(ident, "TRAJECTORY_ERROR_TYPE_UNSPECIFIED", 0, traj.mode, 1, 1,
-                                "only position continuity is supported")
-        if not 1 <= len(elements) <= 30001:
-            return self._reject(ident, "TRAJECTORY_ERROR_TYPE_INVALID_TRAJECTORY_SIZE", 0, len(elements), 1,
-                                30000, "size")
-        times = np.array([e.time_from_start for e in elements])
+            return reject("TRAJECTORY_ERROR_TYPE_UNSPECIFIED", 0, traj.mode, 1, 1, "only position continuity")
+        if not 1 <= n <= MAX_POINTS:
+            return reject("TRAJECTORY_ERROR_TYPE_INVALID_TRAJECTORY_SIZE", 0, n, 1, MAX_POINTS, "size")
         for k, e in enumerate(elements):
-            if len(e.joint_angles) != self.actuators:
-                return self._reject(ident, "TRAJECTORY_ERROR_TYPE_ACTUATOR_COUNT_MISMATCH", 0,
-                                    len(e.joint_angles), self.actuators, self.actuators, f"sample {k}")
-        steps = np.diff(times)
-        if times[0] != 0.0 or (len(steps) > 1 and np.abs(steps[:-1] - 0.001).max() > 1e-6):
-            return self._reject(ident, "TRAJECTORY_ERROR_TYPE_INVALID_TIME_STEP", 0, float(times[0]), 0, 0,
-                                "1 ms steps from 0")
+            for name in ("joint_angles", "joint_speeds", "joint_accelerations"):
+                if len(getattr(e, name)) != self.actuators:
+                    return reject("TRAJECTORY_ERROR_TYPE_ACTUATOR_COUNT_MISMATCH", 0, len(getattr(e, name)),
+                                  self.actuators, self.actuators, f"{name} of sample {k}")
+        times = np.array([e.time_from_start for e in elements])
+        # Sample k at k ms, as a float32 holds it.
+        expected = (np.arange(n) / 1000.0).astype(np.float32).astype(float)
+        off = np.nonzero(times != expected)[0]
+        if len(off):
+            k = int(off[0])
+            return reject("TRAJECTORY_ERROR_TYPE_INVALID_TIME_STEP", k, float(times[k]), expected[k], expected[k],
+                          f"sample {k} is not at {k} ms")
         angles = np.array([list(e.joint_angles) for e in elements])
-        if len(elements) > 1:
-            speed = np.abs(np.diff(angles, axis=0)) / steps[:, None]
-            k, j = np.unravel_index(np.argmax(speed / VLIM_DEG_S), speed.shape)
-            if speed[k, j] > VLIM_DEG_S[j] * 1.01:
-                return self._reject(ident, "TRAJECTORY_ERROR_TYPE_INVALID_JOINT_SPEED", int(j), float(speed[k, j]),
-                                    -VLIM_DEG_S[j], VLIM_DEG_S[j], f"sample {k}")
-        bad = LIMITED & (np.abs(angles) > LIMIT_DEG).any(axis=0)
+        speeds = np.array([list(e.joint_speeds) for e in elements])
+        accelerations = np.array([list(e.joint_accelerations) for e in elements])
+        limited, limit = self._position_limits_deg()
+        bad = limited & (np.abs(angles) > limit).any(axis=0)
         if bad.any():
             j = int(np.argmax(bad))
-            return self._reject(ident, "TRAJECTORY_ERROR_TYPE_INVALID_JOINT_POSITION", j,
-                                float(np.abs(angles[:, j]).max()), -LIMIT_DEG[j], LIMIT_DEG[j], "position limit")
-        now = self.clock()
-        start = now + 0.01
-        self.v = np.zeros(7)
-        self.traj = _Trajectory(start, times, angles, self.q.copy(), ident)
-        self._emit(now, "ACTION_PREPROCESS_START", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
-        self._emit(now + 0.005, "ACTION_PREPROCESS_END", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
-        self._emit(start, "ACTION_START", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
-        self._emit(start + float(times[-1]), "ACTION_END", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
+            return reject("TRAJECTORY_ERROR_TYPE_INVALID_JOINT_POSITION", j, float(np.abs(angles[:, j]).max()),
+                          -limit[j], limit[j], "position limit")
+        if n > 1:  # the angles' own speed (within float32 rounding), then the speeds the message states
+            moved = np.abs(np.diff(angles, axis=0)) / 0.001
+            k, j = np.unravel_index(np.argmax(moved / PRECOMPUTED_VLIM_DEG_S), moved.shape)
+            if moved[k, j] > PRECOMPUTED_VLIM_DEG_S[j] * (1 + 1e-3):
+                return reject("TRAJECTORY_ERROR_TYPE_INVALID_JOINT_SPEED", int(j), float(moved[k, j]),
+                              -PRECOMPUTED_VLIM_DEG_S[j], PRECOMPUTED_VLIM_DEG_S[j], f"angles of sample {k}")
+        for values, limit, error, what in (
+                (speeds, PRECOMPUTED_VLIM_DEG_S, "TRAJECTORY_ERROR_TYPE_INVALID_JOINT_SPEED", "speed"),
+                (accelerations, PRECOMPUTED_ALIM_DEG_S2, "TRAJECTORY_ERROR_TYPE_INVALID_JOINT_ACCELERATION",
+                 "acceleration")):
+            k, j = np.unravel_index(np.argmax(np.abs(values) / limit), values.shape)
+            if abs(values[k, j]) > limit[j]:
+                return reject(error, int(j), float(values[k, j]), -limit[j], limit[j], f"{what} of sample {k}")
+        if np.abs(angles - angles[0]).max() <= self.no_motion_deg:
+            return reject("TRAJECTORY_ERROR_TYPE_JOINT_NO_MOTION", 0, 0.0, 0.0, 0.0,
+                          "the actuators are already at the trajectory's configuration")
+        self.traj = _Trajectory(done, times, angles, self.q.copy(), ident)
+        self._emit(self.clock(), "ACTION_PREPROCESS_START", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
+        self._emit(done, "ACTION_PREPROCESS_END", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
+        self._emit(done, "ACTION_START", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
+        self._emit(done + float(times[-1]), "ACTION_END", "PLAY_PRE_COMPUTED_TRAJECTORY", ident)
 
     def _m_OnNotificationActionTopic(self, router, args):
         from kortex_api.autogen.messages import Common_pb2

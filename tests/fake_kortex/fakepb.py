@@ -1,15 +1,20 @@
 """Strict stand-ins for protobuf messages and enums, for the fake kortex_api (no protobuf needed).
 
 Like generated protobuf classes: setting an unknown field raises AttributeError; scalar fields check their
-type; message and repeated fields cannot be assigned (use CopyFrom, add, append, extend); enum wrappers
-have Name / Value; unset fields read as their defaults.
+type; `float` fields hold what a protobuf `float` holds, the value rounded to float32 (the Kortex messages
+declare float, never double); message and repeated fields cannot be assigned (use CopyFrom, add, append,
+extend); enum wrappers have Name / Value; unset fields read as their defaults. `SerializeToString` /
+`ParseFromString` carry messages of scalar fields (the error payload of a frame), in a format of their own.
 """
 
 from __future__ import annotations
 
+import json
 import numbers
 
-SCALARS = {"int": 0, "float": 0.0, "str": "", "bool": False}
+import numpy as np
+
+SCALARS = {"int": 0, "float": 0.0, "str": "", "bool": False, "bytes": b""}
 
 
 class EnumType:
@@ -56,10 +61,12 @@ def _check_scalar(owner: str, field: str, kind: str, value):
     if kind == "int" and isinstance(value, numbers.Integral):
         return int(value)
     if kind == "float" and isinstance(value, numbers.Real) and not isinstance(value, bool):
-        return float(value)
+        return float(np.float32(value))  # a protobuf float is 32 bits on the wire and in the message
     if kind == "str" and isinstance(value, str):
         return value
     if kind == "bool" and isinstance(value, bool):
+        return value
+    if kind == "bytes" and isinstance(value, bytes):
         return value
     raise TypeError(f"{value!r} has type {type(value).__name__}, but expected one of: {kind} "
                     f"(field {owner}.{field})")
@@ -214,6 +221,24 @@ class Message:
 
     def __eq__(self, other):
         return type(other) is type(self) and self.ListFields() == other.ListFields()
+
+    def SerializeToString(self) -> bytes:
+        out = {}
+        for name, v in self.ListFields():
+            if not isinstance(self.FIELDS[name], str) or self.FIELDS[name] == "bytes":
+                raise TypeError(f"this test double serialises scalar fields only, not {type(self).__name__}.{name}")
+            out[name] = v
+        return json.dumps(out).encode()
+
+    def ParseFromString(self, data: bytes) -> int:
+        try:
+            values = json.loads(bytes(data).decode())
+        except (UnicodeDecodeError, ValueError):
+            raise ValueError(f"Error parsing message of type {type(self).__name__}") from None
+        self._values.clear()
+        for name, v in values.items():
+            setattr(self, name, v)
+        return len(data)
 
     def __repr__(self):
         return f"{type(self).__name__}({', '.join(f'{k}={v!r}' for k, v in self.ListFields())})"

@@ -16,6 +16,9 @@ class RouterClientSendOptions:
 
 
 class RouterClient:
+    """Every call is one frame written with `transport.send`, then the arm's answer (or an error, or
+    concurrent.futures.TimeoutError when none came within the call's timeout)."""
+
     def __init__(self, transport, errorCallback=None):
         self.transport = transport
         self.errorCallback = errorCallback
@@ -26,6 +29,8 @@ class RouterClient:
         logging.getLogger("kortex_api").error("router error: %s", exception)
 
     def _call(self, method: str, payload, options, device_id: int = 0):
+        import fake_gen3
+
         if not isinstance(options, RouterClientSendOptions):
             raise TypeError(f"options must be RouterClientSendOptions, got {type(options).__name__}")
         arm = self.transport._arm
@@ -33,4 +38,5 @@ class RouterClient:
             from kortex_api.Exceptions.KClientException import KClientException
 
             raise KClientException(f"{method}: transport is not connected")
+        self.transport.send(fake_gen3.WireFrame(method, payload))
         return arm.handle(self, method, payload, options, device_id)

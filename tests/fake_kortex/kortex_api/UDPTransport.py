@@ -1,4 +1,7 @@
 class UDPTransport:
+    """Datagrams: `send` writes one frame, whole; frames sent from two threads do not mix
+    (the simulated arm checks interleaving on the TCP stream only)."""
+
     _kind = "udp"
 
     def __init__(self):
@@ -15,3 +18,11 @@ class UDPTransport:
         arm, self._arm = self._arm, None
         if arm is not None:
             arm.disconnect(self)
+
+    def send(self, frame):
+        arm = self._arm
+        if arm is None:
+            from kortex_api.Exceptions.KClientException import KClientException
+
+            raise KClientException("send: transport is not connected")
+        arm.transmit(self, frame)
