@@ -4,6 +4,7 @@ fake recorded and on what its joints did, not on how fast the test ran: times ar
 backend under test shares (tests/fake_kortex/fake_gen3.py: FakeClock, blind to the stalls of a loaded
 machine), never the wall."""
 
+import concurrent.futures
 import importlib
 import json
 import logging
@@ -21,7 +22,7 @@ from shared.robot.backend import TrajectoryRequest
 from shared.robot.controller import ArmController
 from shared.robot.kinematics import Gen3Kinematics
 from shared.robot.safety import SafetyError, SafetyLimits
-from shared.robot.trajectory import joint_move
+from shared.robot.trajectory import JointTrajectory, joint_move
 from tests.conftest import wait_for
 
 FAKE_DIR = Path(__file__).parent / "fake_kortex"
@@ -63,9 +64,12 @@ class Rig:
     def __init__(self, fake_module):
         self.fake_module = fake_module
         self.backends = []
+        self.arms = []
 
     def arm(self, q_deg=START_DEG, **fake_kw):
-        return self.fake_module.FakeGen3(ip="192.0.2.10", username=USER, password=PASSWORD, q_deg=q_deg, **fake_kw)
+        gen3 = self.fake_module.FakeGen3(ip="192.0.2.10", username=USER, password=PASSWORD, q_deg=q_deg, **fake_kw)
+        self.arms.append(gen3)
+        return gen3
 
     def backend(self, gen3, **kw):
         from shared.drivers.kortex import KortexArm
@@ -83,6 +87,10 @@ def rig(fake, creds):
     yield r
     for b in r.backends:
         b.close()
+    # Whatever the test did: no two frames were ever written at once on a TCP stream (the backend's threads and
+    # the SDK's session keep-alive all write on it).
+    for gen3 in r.arms:
+        assert gen3.interleaved == [], gen3.interleaved
 
 
 # The controller's own watchdog (a stalled control loop) is the subject of the simulator's tests (test_sim) and
@@ -144,7 +152,7 @@ def test_missing_credentials_give_a_clear_error_and_nothing_is_opened(fake, monk
     secret.chmod(0o600)
     arm = KortexArm(ip=gen3.ip, credentials_file=str(secret))
     try:
-        assert gen3.sessions_created == {"tcp": 1, "udp": 1}
+        assert gen3.sessions_created == {"tcp": 2, "udp": 1}  # commands, the e-stop, feedback
     finally:
         arm.close()
 
@@ -274,7 +282,7 @@ def test_an_exception_mid_trajectory_stops_the_arm(rig, kin, execution):
         def fail_next(state):
             ticks[0] += 1
             if ticks[0] == 10:
-                gen3.fail("SendJointSpeedsCommand", KServerException(3, 1, "injected"))
+                gen3.fail("SendJointSpeedsCommand", rig.fake_module.server_error("METHOD_FAILED", "injected"))
 
         t0 = gen3.clock()
         with pytest.raises(KServerException, match="ERROR_DEVICE.* => injected"):
@@ -341,21 +349,21 @@ def test_a_trajectory_longer_than_the_arm_plays_is_refused_before_anything_is_se
     b = rig.backend(gen3)
     ctl = _controller(b, kin, max_motion_duration_s=60)
     q0 = b.read().q_rad
-    with pytest.raises(TrajectoryRejected, match="30 s"):
+    with pytest.raises(TrajectoryRejected, match=r"lasts 3\d\.\d+ s: \d+ samples of 1 ms, and the arm plays at most 30000"):
         ctl.move_joints(q0 + np.eye(7)[0] * 0.5, speed_scale=0.02)  # ~34 s
     assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
     assert not gen3.moving
 
 
 def test_the_arms_own_rejection_is_reported_with_its_error_report(rig):
-    gen3 = rig.arm()
+    # Joint limits set in the Web App, tighter than the arm's own: the backend does not know them.
+    gen3 = rig.arm(web_app_limits_deg=[None, 25.0, None, None, None, None, None])
     b = rig.backend(gen3)
-    q0 = b.read().q_rad
-    # Checked by nobody here: 2 rad/s on joint 1, beyond what the firmware accepts (80°/s).
-    traj = joint_move(q0, q0 + np.eye(7)[0] * 0.5, np.full(7, 2.0), np.full(7, 40.0))
-    out = b.execute_trajectory(TrajectoryRequest(traj, np.full(7, 10.0)), lambda t_s: None)
-    assert not out.completed and "rejected" in out.reason and "INVALID_JOINT_SPEED" in out.reason
-    assert not gen3.moving
+    q0 = b.read().q_rad  # joint 2 at 20°
+    traj = joint_move(q0, q0 + np.eye(7)[1] * 0.1, np.full(7, 0.5), np.full(7, 1.0))  # to 25.7°
+    out = b.execute_trajectory(TrajectoryRequest(traj, np.full(7, 0.5)), lambda t_s: None)
+    assert not out.completed and "rejected" in out.reason and "INVALID_JOINT_POSITION on joint 2" in out.reason
+    assert not gen3.moving and _off(gen3, q0) < 1e-3
 
 
 def test_stale_feedback_stops_the_motion(rig, kin):
@@ -405,11 +413,9 @@ def test_the_feedback_link_reconnects_with_backoff(rig):
 
 
 def test_close_is_bounded_even_when_stop_fails(rig):
-    from kortex_api.Exceptions.KServerException import KServerException
-
     gen3 = rig.arm()
     b = rig.backend(gen3, close_timeout_s=3.0)
-    gen3.fail("Stop", KServerException(3, 1, "stop refused"), times=None)
+    gen3.fail("Stop", rig.fake_module.server_error("METHOD_FAILED", "stop refused"), times=None)
     gen3.delay("CloseSession", 30.0)
     t0 = gen3.clock()
     b.close()
@@ -470,9 +476,10 @@ def _service(rig, tmp_path, **backend):
     from shared.pipeline.arm import ArmService, ArmServiceConfig
 
     gen3 = rig.arm()
+    # A Kortex rig keeps pre-computed trajectories within 50°/s: velocity_scale 0.6 (48°/s on joints 1-4).
     cfg = ArmServiceConfig(rig="kx", backend={"type": "kortex", "ip": gen3.ip, "clock": gen3.clock, **backend},
                            operator_socket=str(tmp_path / "op" / "arm.sock"), speed_scale=1.0,
-                           limits={"watchdog_timeout_s": WATCHDOG_S})
+                           limits={"watchdog_timeout_s": WATCHDOG_S, "velocity_scale": 0.6})
     svc = ArmService(cfg, FakeBus())
     rig.backends.append(svc.backend)
     return svc, gen3
@@ -576,10 +583,11 @@ NAMES = {
 ENUMS = {
     "Base_pb2": ["SINGLE_LEVEL_SERVOING", "LOW_LEVEL_SERVOING", "ACTION_END", "ACTION_ABORT", "ACTION_START",
                  "ACTION_PREPROCESS_ABORT", "PLAY_PRE_COMPUTED_TRAJECTORY", "GRIPPER_POSITION",
-                 "TRAJECTORY_CONTINUITY_MODE_POSITION", "EMERGENCY_STOP_ACTIVATED", "EMERGENCY_LINE_ACTIVATED"],
-    "Common_pb2": ["ARMSTATE_IN_FAULT", "ARMSTATE_SERVOING_READY"],
+                 "TRAJECTORY_CONTINUITY_MODE_POSITION", "EMERGENCY_STOP_ACTIVATED", "EMERGENCY_LINE_ACTIVATED",
+                 "TRAJECTORY_ERROR_TYPE_JOINT_NO_MOTION", "ACTION_PREPROCESS_START", "ACTION_PREPROCESS_END"],
+    "Common_pb2": ["ARMSTATE_IN_FAULT", "ARMSTATE_SERVOING_READY", "ARMSTATE_INITIALIZATION"],
     "Errors_pb2": ["ROBOT_NOT_MOVING", "ROBOT_IN_FAULT", "ROBOT_IN_EMERGENCY_STOP", "WRONG_SERVOING_MODE",
-                   "CONTROL_WRONG_STARTING_POINT"],
+                   "CONTROL_WRONG_STARTING_POINT", "ROBOT_NOT_READY", "UNSUPPORTED_ACTION", "FRAME_DECODING_ERR"],
     "ProductConfiguration_pb2": ["END_EFFECTOR_TYPE_ROBOTIQ_2F_85", "END_EFFECTOR_TYPE_NOT_INSTALLED"],
 }
 METHODS = ["GetActuatorCount", "SetServoingMode", "GetServoingMode", "GetArmState", "GetProductConfiguration",
@@ -589,7 +597,8 @@ FIELDS = {"Base_pb2.PreComputedJointTrajectoryElement": ["joint_angles", "joint_
                                                          "time_from_start"],
           "Base_pb2.JointSpeed": ["joint_identifier", "value", "duration"],
           "Session_pb2.CreateSessionInfo": ["username", "password", "session_inactivity_timeout",
-                                            "connection_inactivity_timeout"]}
+                                            "connection_inactivity_timeout"],
+          "Frame_pb2.Error": ["error_code", "error_sub_code", "error_sub_string"]}
 
 _PROBE = """
 import importlib, inspect, json, sys
@@ -644,12 +653,20 @@ def test_the_kortex_deploy_config_has_no_credentials_and_drives_the_arm(rig):
 
     raw = yaml.safe_load(Path("deploy/services/arm-kortex.yaml").read_text())
     assert not {"username", "password"} & set(raw["backend"]) and "admin" not in json.dumps(raw)
-    assert cfg.backend["type"] == "kortex" and cfg.limits["max_motion_duration_s"] <= 30
+    assert cfg.backend["type"] == "kortex" and cfg.limits["max_motion_duration_s"] < 30  # ≤ 30 000 samples
     assert cfg.speed_scale * cfg.limits["velocity_scale"] <= 0.25  # a reduced-speed first run
+    # What the arm takes in a pre-computed trajectory: 50°/s, and Kinova's hard accelerations × the velocity scale
+    # (with room for the up to ~80 % a 1 ms resampling of a sub-millimetre move adds to the planned peak).
+    from shared.robot import description as gen3_desc
+
+    vmax = np.asarray(gen3_desc.VELOCITY_LIMITS_RAD_S) * cfg.limits["velocity_scale"]
+    assert (vmax <= gen3_desc.PRECOMPUTED_SPEED_LIMIT_RAD_S).all()
+    amax = np.asarray(gen3_desc.ACCELERATION_LIMITS_RAD_S2) * cfg.limits["velocity_scale"]
+    assert 1.8 * cfg.limits["acceleration_rad_s2"] <= amax.min()
     gen3 = rig.arm()
     backend = make_backend(cfg.backend, None, cfg)
     rig.backends.append(backend)
-    assert backend.execution == "trajectory" and gen3.sessions_created == {"tcp": 1, "udp": 1}
+    assert backend.execution == "trajectory" and gen3.sessions_created == {"tcp": 2, "udp": 1}
 
 
 def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
@@ -660,7 +677,7 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
     ctl = _controller(b, kin)
     q0 = b.read().q_rad
     gen3.link_down("tcp")
-    with pytest.raises(TimeoutError, match=r"^\w+: no answer within \d+ ms$"):
+    with pytest.raises(concurrent.futures.TimeoutError):  # as the real API raises it: no answer in time
         ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
     with pytest.raises(KortexError, match="down"):  # while it is down: refused, nothing moves
         ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
@@ -670,7 +687,7 @@ def test_the_command_link_reconnects_before_the_next_motion(rig, kin):
     t0 = gen3.clock()
     rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.1)
     assert rep.completed, rep.reason
-    assert gen3.sessions_created["tcp"] == 2 and gen3.servoing_mode == 2
+    assert gen3.sessions_created["tcp"] == 3 and gen3.servoing_mode == 2  # the command link's second
     _assert_stopped_after(gen3, t0)
 
 
@@ -685,3 +702,246 @@ def test_stale_feedback_is_reported_on_the_errors_key(rig, tmp_path):
         assert any("arm feedback is" in m and "ms old" in m for m in svc.bus.errors), svc.bus.errors
     finally:
         svc.close()
+
+
+# -- what the real arm would reject or do differently -----------------------------------------------------------
+def _request(q0, dq, v=0.5, a=1.0, cap=None):
+    traj = joint_move(q0, q0 + np.asarray(dq, float), np.full(7, v), np.full(7, a))
+    return TrajectoryRequest(traj, np.full(7, v if cap is None else cap))
+
+
+def _no_poll(t_s):
+    return None
+
+
+def test_joint_limits_are_the_gen3_user_guides_in_the_urdf_the_safety_layer_ik_and_the_fake(rig, kin):
+    from shared.drivers.kortex import TrajectoryRejected
+    from shared.robot import description as gen3_desc
+    from shared.robot.safety import SafetyMonitor
+
+    manual = {1: 2.24, 3: 2.57, 5: 2.09}  # joints 2, 4, 6 (Gen3 user guide; ros_kortex gen3_macro.xacro)
+    for j, lim in manual.items():
+        assert gen3_desc.POSITION_LIMITS_RAD[j] == lim
+        assert f'<limit lower="{-lim:.9g}" upper="{lim:.9g}"' in gen3_desc.URDF_PATH.read_text()
+        assert kin.lower[j] == pytest.approx(-lim) and kin.upper[j] == pytest.approx(lim)
+        assert rig.fake_module.LIMIT_DEG[j] == pytest.approx(np.degrees(lim))
+    # IK never proposes a configuration beyond them, even from a start outside.
+    q_far = np.array([0.0, 2.35, 0.0, 2.6, 0.0, 2.2, 0.0])
+    assert np.all(np.abs(kin.ik(kin.fk(np.array([0.0, 0.35, np.pi, -2.2, 0.0, -1.0, np.pi / 2])), q_far).q[[1, 3, 5]])
+                  <= np.array(list(manual.values())) + 1e-9)
+    monitor = SafetyMonitor(kin)
+    inside = np.array([0.0, 2.2, 0.0, -2.5, 0.0, 2.0, 0.0])
+    for j, q in ((1, 2.3), (3, -2.6), (5, 2.15)):  # within the old 2.41 / 2.66 / 2.23, beyond the manual's
+        bad = inside.copy()
+        bad[j] = q
+        with pytest.raises(SafetyError, match=f"joint {j + 1} target"):
+            monitor.check_configuration(bad)
+    # Through the backend: joint 2 near its limit (125°), a plan to 2.3 rad is refused before anything is sent,
+    # by the controller and by the backend itself (a trajectory nobody checked).
+    gen3 = rig.arm(q_deg=[10.0, 125.0, 180.0, -120.0, 0.0, -60.0, 90.0])
+    b = rig.backend(gen3)
+    ctl = _controller(b, kin)
+    q0 = b.read().q_rad
+    goal = q0.copy()
+    goal[1] = 2.3
+    with pytest.raises(SafetyError, match=r"joint 2 target 2\.300 rad outside \[-2\.240, 2\.240\]"):
+        ctl.move_joints(goal, speed_scale=0.5)
+    with pytest.raises(TrajectoryRejected, match=r"joint 2 would reach 131\.\d\d°, beyond its limit ±128\.34°"):
+        b.execute_trajectory(_request(q0, goal - q0), _no_poll)
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == [] and not gen3.moving
+
+
+def test_what_is_sent_stays_within_kinovas_acceleration_limits_and_the_precomputed_speed_limit(rig, kin):
+    from shared.drivers.kortex import TrajectoryRejected
+
+    gen3 = rig.arm()
+    b = rig.backend(gen3)  # velocity_scale 1: accelerations up to Kinova's hard 4.94 / 9.5 rad/s²
+    q0 = b.read().q_rad
+    # Beyond the hard limit itself (a plan at 6 rad/s² that nobody checked): refused, nothing sent.
+    with pytest.raises(TrajectoryRejected, match=r"joint 1 would accelerate at [5-7]\.\d\d rad/s², above 4\.94 "):
+        b.execute_trajectory(_request(q0, np.eye(7)[0] * 0.05, v=0.5, a=6.0), _no_poll)
+    # Up to 75°/s, within the joint speed limit but above the 50°/s of pre-computed trajectories.
+    ctl = _controller(b, kin)
+    with pytest.raises(TrajectoryRejected, match=r"joint 1 would move at [67]\d\.\d°/s, above the 50°/s"):
+        ctl.move_joints(q0 + np.eye(7)[0] * 1.0, speed_scale=1.0)
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
+    # A 2 mrad move at the default 2.8 rad/s²: resampled at 1 ms it sends ~4 rad/s², within 4.94 at velocity
+    # scale 1 (and played), above 4.94 × 0.5 at velocity scale 0.5 (refused).
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.002, speed_scale=1.0)
+    assert rep.completed, rep.reason
+    b.close()
+    gen3.shutdown()
+    gen3 = rig.arm()
+    half = SafetyLimits(velocity_scale=0.5, watchdog_timeout_s=WATCHDOG_S)
+    b = rig.backend(gen3, limits=half)
+    ctl = ArmController(b, kin, half)
+    q0 = b.read().q_rad
+    with pytest.raises(TrajectoryRejected, match=r"joint 1 would accelerate at 3\.\d\d rad/s², above 2\.47 "
+                                                 r"\(Kinova's hard limit 4\.94 × limits\.velocity_scale 0\.50"):
+        ctl.move_joints(q0 + np.eye(7)[0] * 0.002, speed_scale=1.0)
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == [] and not gen3.moving
+    b.close()
+    gen3.shutdown()
+    # The shipped first-run limits (velocity_scale 0.25 with acceleration_rad_s2 0.65): small and larger moves
+    # at full speed scale are sent and played (the last goal is where the arm already is: nothing to send).
+    gen3 = rig.arm()
+    shipped = SafetyLimits(velocity_scale=0.25, acceleration_rad_s2=0.65, watchdog_timeout_s=WATCHDOG_S)
+    b = rig.backend(gen3, limits=shipped)
+    ctl = ArmController(b, kin, shipped)
+    q0 = b.read().q_rad
+    far = q0 + np.eye(7)[0] * 0.1 + np.eye(7)[5] * 0.1
+    # 0.13 mrad is the move whose resampling overshoots its planned acceleration most (~1.8×).
+    for goal in (q0 + np.eye(7)[0] * 0.00013, q0 + np.eye(7)[0] * 0.002, far, far):
+        rep = ctl.move_joints(goal, speed_scale=1.0)
+        assert rep.completed, rep.reason
+        assert _off(gen3, goal) < 0.011
+    assert len(gen3.calls_of("PlayPreComputedJointTrajectory")) == 3
+
+
+@pytest.mark.parametrize("why", ["stop", "start timeout"])
+def test_a_motion_abandoned_before_action_start_is_stopped_again_when_the_arm_starts_it(rig, why):
+    gen3 = rig.arm(validate_s=0.15)  # the arm takes 150 ms to validate before it starts
+    b = rig.backend(gen3, start_timeout_s=0.05, late_start_s=1.0)
+    q0 = b.read().q_rad
+    request = _request(q0, np.eye(7)[0] * 0.3)
+
+    def poll(t_s):
+        return "stop commanded" if why == "stop" else None
+
+    out = b.execute_trajectory(request, poll)
+    assert not out.completed
+    assert out.reason == ("stop commanded" if why == "stop" else "the arm did not start the trajectory within 0.05 s")
+    play = gen3.calls_of("PlayPreComputedJointTrajectory")[0]
+    started_at = play.t + 0.15
+    # The arm started it after it had been stopped, and the backend, still listening, stopped it again.
+    assert any(c.t >= started_at for c in gen3.calls_of("Stop")), [c.t - started_at for c in gen3.calls_of("Stop")]
+    gen3.clock.sleep(0.3)  # long enough for the trajectory to be well under way, were it playing
+    assert not gen3.moving and _off(gen3, q0) < 0.005, _off(gen3, q0)
+
+
+def test_the_start_timeout_counts_from_the_end_of_the_upload(rig):
+    # The upload of this 1 s trajectory takes ~0.3 s on the link, longer than the start timeout.
+    gen3 = rig.arm(link_bytes_per_s=380e3)
+    b = rig.backend(gen3, start_timeout_s=0.2)
+    q0 = b.read().q_rad
+    request = _request(q0, np.eye(7)[0] * 0.25)
+    t0 = gen3.clock()
+    out = b.execute_trajectory(request, _no_poll)
+    assert out.completed, out.reason
+    assert gen3.calls_of("PlayPreComputedJointTrajectory")[0].t - t0 > 0.2  # the upload did take that long
+    assert _off(gen3, request.trajectory.q_rad[-1]) < 0.011
+
+
+def test_one_writer_at_a_time_on_every_transport_and_the_estop_never_waits_behind_an_upload(rig):
+    # A slow link: the upload of this 1 s trajectory is on the wire for ~0.4 s, while the session keep-alive
+    # thread and the e-stop both want to write.
+    gen3 = rig.arm(link_bytes_per_s=300e3, keepalive_s=0.01)
+    b = rig.backend(gen3)
+    q0 = b.read().q_rad
+    request = _request(q0, np.eye(7)[0] * 0.25)
+    result = {}
+
+    def motion():
+        try:
+            result["outcome"] = b.execute_trajectory(request, _no_poll)
+        except Exception as exc:  # the arm refuses the trajectory once it is in e-stop
+            result["error"] = exc
+
+    worker = threading.Thread(target=motion)
+    worker.start()
+    assert wait_for(lambda: "PlayPreComputedJointTrajectory" in [f.method for f in gen3._on_wire.values()], 10,
+                    poll_s=0.002)
+    keepalives = gen3.keepalives
+    t_estop = gen3.clock()
+    b.emergency_stop("test")
+    estop = gen3.calls_of("ApplyEmergencyStop")[-1]
+    worker.join(10)
+    assert not worker.is_alive()
+    play = gen3.calls_of("PlayPreComputedJointTrajectory")[0]
+    # The e-stop reached the arm within a control call's time, before the upload had even arrived.
+    assert estop.t - t_estop < 0.05 and estop.t < play.t, (estop.t - t_estop, play.t - estop.t)
+    assert gen3.estop_applied and not gen3.moving and _off(gen3, q0) < 1e-3
+    assert "ROBOT_IN_EMERGENCY_STOP" in str(result.get("error")), result
+    # The keep-alive thread kept writing meanwhile, and no frame ever interleaved with another.
+    assert gen3.keepalives > keepalives and gen3.interleaved == []
+
+
+def test_the_number_of_samples_and_their_times_are_what_the_arm_takes(rig):
+    from shared.drivers.kortex import PRECOMPUTED_MAX_POINTS, TrajectoryRejected, precomputed_samples
+
+    assert PRECOMPUTED_MAX_POINTS == 30000
+    assert precomputed_samples(29.999) == 30000 and precomputed_samples(30.0) == 30001
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    q0 = b.read().q_rad
+    # Exactly 30 s: 30 001 samples, one more than the arm takes. Refused before anything is sent.
+    times = np.arange(3001) * 0.01
+    slow = JointTrajectory(times, q0 + np.outer(np.sin(np.pi * times / 60.0) ** 2, np.eye(7)[0] * 0.01))
+    with pytest.raises(TrajectoryRejected, match=r"30\.000 s: 30001 samples of 1 ms, and the arm plays at most 30000"):
+        b.execute_trajectory(TrajectoryRequest(slow, np.full(7, 0.5)), _no_poll)
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
+    # time_from_start travels as float32: sample k is exactly the float32 of k ms.
+    msg, n = b._build_precomputed(_request(q0, np.eye(7)[0] * 0.05))
+    sent = np.array([e.time_from_start for e in msg.trajectory_elements])
+    assert len(sent) == n and np.array_equal(sent, (np.arange(n) / 1000.0).astype(np.float32).astype(float))
+    assert all(float(np.float32(v)) == v for e in msg.trajectory_elements[:50] for v in e.joint_angles)
+
+
+def test_a_goal_already_reached_is_done_without_a_trajectory(rig, kin):
+    gen3 = rig.arm()
+    b = rig.backend(gen3)
+    ctl = _controller(b, kin)
+    q0 = b.read().q_rad
+    rep = ctl.move_joints(q0, speed_scale=0.5)
+    assert rep.completed, rep.reason
+    assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
+    # A motion the arm still finds too small to move (its JOINT_NO_MOTION): done, the arm being at the goal.
+    gen3.no_motion_deg = 0.1
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.001, speed_scale=0.5)
+    assert rep.completed, rep.reason
+    assert len(gen3.calls_of("PlayPreComputedJointTrajectory")) == 1 and _off(gen3, q0) < 1e-6
+
+
+def test_after_clear_faults_nothing_moves_before_the_arm_is_ready(rig, kin):
+    gen3 = rig.arm(ready_after_clear_s=0.2)
+    b = rig.backend(gen3)
+    ctl = _controller(b, kin)
+    q0 = b.read().q_rad
+    ctl.engage_estop("test", "test")
+    assert gen3.estop_applied
+    ctl.clear_estop("operator (test)")
+    # ClearFaults took effect at once (no fault bit), but the arm was ready only 0.2 s later: the clear waited.
+    assert gen3.clock() >= gen3.ready_at and not gen3.estop_applied
+    rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.05, speed_scale=0.5)
+    assert rep.completed, rep.reason
+
+
+def test_the_sdk_hint_names_where_kinova_distributes_the_wheel(monkeypatch):
+    from shared.drivers import kortex
+
+    hint = kortex.SDK_HINT
+    assert "not on PyPI" in hint and "artifactory.kinovaapps.com" in hint
+    assert "kortex_api-2.6.0.post3-py3-none-any.whl" in hint and "pip install" in hint
+    monkeypatch.setitem(sys.modules, "kortex_api", None)  # not installed
+    with pytest.raises(kortex.KortexError, match=r"artifactory\.kinovaapps\.com.*\(ModuleNotFoundError: "):
+        kortex._sdk()
+
+
+def test_the_fake_answers_like_the_arm(rig):
+    from kortex_api.autogen.messages import Errors_pb2
+    from kortex_api.Exceptions.KServerException import KServerException
+
+    # Errors are built from the answer's frame, with every code the backend may meet.
+    exc = rig.fake_module.server_error("UNSUPPORTED_ACTION", "no gripper")
+    assert isinstance(exc, KServerException) and exc.get_error_sub_code() == Errors_pb2.UNSUPPORTED_ACTION == 46
+    assert "sub name=UNSUPPORTED_ACTION => no gripper" in str(exc)
+    gen3 = rig.arm(gripper=False)
+    b = rig.backend(gen3, gripper="robotiq_2f_85")  # told a gripper is there: the arm refuses
+    with pytest.raises(KServerException, match="UNSUPPORTED_ACTION"):
+        b.send_gripper(0.02)
+    # Floats are float32, as on the wire.
+    from kortex_api.autogen.messages import Base_pb2
+
+    e = Base_pb2.PreComputedJointTrajectoryElement()
+    e.time_from_start = 0.1
+    assert e.time_from_start == float(np.float32(0.1)) != 0.1

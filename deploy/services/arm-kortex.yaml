@@ -23,7 +23,10 @@ backend:
 rate_hz: 100.0
 # First runs at reduced speed: every motion at most speed_scale × limits.velocity_scale × the joint velocity
 # limits (here 0.5 × 0.25: about 10 %, 8°/s on the big joints). Raise speed_scale, then velocity_scale, once
-# the rig is validated.
+# the rig is validated. The arm plays pre-computed trajectories at most 50°/s: velocity_scale ≤ 0.62 keeps
+# every motion within it (faster ones are refused). Accelerations are refused above Kinova's hard limits ×
+# velocity_scale (here 1.24 rad/s² on joints 1-4), and resampling a short move at 1 ms adds up to ~80 % to its
+# planned peak: acceleration_rad_s2 ≤ 4.94 × velocity_scale / 1.8.
 speed_scale: 0.5
 max_command_age_s: 0.2
 future_tolerance_s: 0.05
@@ -31,13 +34,14 @@ command_queue: 8
 operator_socket: ""
 limits:
   velocity_scale: 0.25             # hard cap of the safety layer, whatever a command asks
+  acceleration_rad_s2: 0.65        # per joint, planned; what is sent stays within 4.94 × velocity_scale rad/s²
   workspace_min_m: [-0.95, -0.75, -0.01]
   workspace_max_m: [0.7, 0.75, 1.3]
   table_z_m: 0.0
   table_clearance_m: 0.005
   watchdog_timeout_s: 0.25
   state_timeout_s: 0.2             # a motion stops when the feedback is older than this
-  max_motion_duration_s: 30        # the arm plays pre-computed trajectories of at most 30 s
+  max_motion_duration_s: 29.9      # the arm plays pre-computed trajectories of at most 30 000 samples (29.999 s)
   position_tolerance_rad: 0.05     # a motion stops when the arm is further than this from its plan
 bus:
   mode: peer
