@@ -20,8 +20,9 @@ from shared.robot.trajectory import JointTrajectory, joint_move
 HOME = np.array([0.0, 0.35, np.pi, -2.2, 0.0, -1.0, np.pi / 2])
 # The arm reaching forward and down: the second wrist link 4 mm under the table top, 0.4 m from the base axis,
 # every other frame (the tool frames included) above the table; the workspace floor is 1 cm under the table.
-WRIST_UNDER_TABLE = np.array([0.35, 1.515, 3.07, -1.65, -0.39, -2.12, 2.24])
-WRIST_ON_TABLE = WRIST_UNDER_TABLE - np.eye(7)[1] * 0.03  # joint 2 a little less: the same wrist 2 mm above
+# Joint 6 within the Gen3's ±2.09 rad (the wrist link's height does not depend on it).
+WRIST_UNDER_TABLE = np.array([0.35, 1.515, 3.07, -1.65, -0.39, -2.08, 2.24])
+WRIST_ON_TABLE = WRIST_UNDER_TABLE - np.eye(7)[1] * 0.03  # joint 2 a little less: the same wrist 8 mm above
 NOT_FINITE = [np.nan, np.inf, -np.inf]
 
 
