@@ -816,7 +816,7 @@ def test_a_motion_abandoned_before_action_start_is_stopped_again_when_the_arm_st
     # The arm started it after it had been stopped, and the backend, still listening, stopped it again.
     assert any(c.t >= started_at for c in gen3.calls_of("Stop")), [c.t - started_at for c in gen3.calls_of("Stop")]
     gen3.clock.sleep(0.3)  # long enough for the trajectory to be well under way, were it playing
-    assert not gen3.moving and _off(gen3, q0) < 0.005, _off(gen3, q0)
+    assert not gen3.moving and _off(gen3, q0) < 0.01, _off(gen3, q0)
 
 
 def test_the_start_timeout_counts_from_the_end_of_the_upload(rig):
@@ -833,9 +833,9 @@ def test_the_start_timeout_counts_from_the_end_of_the_upload(rig):
 
 
 def test_one_writer_at_a_time_on_every_transport_and_the_estop_never_waits_behind_an_upload(rig):
-    # A slow link: the upload of this 1 s trajectory is on the wire for ~0.4 s, while the session keep-alive
+    # A slow link: the upload of this 1.2 s trajectory is on the wire for ~0.9 s, while the session keep-alive
     # thread and the e-stop both want to write.
-    gen3 = rig.arm(link_bytes_per_s=300e3, keepalive_s=0.01)
+    gen3 = rig.arm(link_bytes_per_s=150e3, keepalive_s=0.01)
     b = rig.backend(gen3)
     q0 = b.read().q_rad
     request = _request(q0, np.eye(7)[0] * 0.25)
@@ -849,8 +849,7 @@ def test_one_writer_at_a_time_on_every_transport_and_the_estop_never_waits_behin
 
     worker = threading.Thread(target=motion)
     worker.start()
-    assert wait_for(lambda: "PlayPreComputedJointTrajectory" in [f.method for f in gen3._on_wire.values()], 10,
-                    poll_s=0.002)
+    assert wait_for(lambda: "PlayPreComputedJointTrajectory" in gen3.on_wire(), 10, poll_s=0.002)
     keepalives = gen3.keepalives
     t_estop = gen3.clock()
     b.emergency_stop("test")

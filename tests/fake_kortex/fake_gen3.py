@@ -316,6 +316,11 @@ class FakeGen3:
     def _server_error(self, sub: str, text: str = ""):
         return server_error(sub, text)
 
+    def on_wire(self) -> list[str]:
+        """The methods whose frames are being written on a TCP stream now."""
+        with self._wire_lock:
+            return [f.method for f in self._on_wire.values()]
+
     def transmit(self, transport, frame: WireFrame) -> None:
         """One frame on the transport, for as long as its bytes take on the link. On the TCP stream a frame
         written while another is on the wire interleaves with it: both are lost."""
