@@ -349,7 +349,8 @@ def test_a_trajectory_longer_than_the_arm_plays_is_refused_before_anything_is_se
     b = rig.backend(gen3)
     ctl = _controller(b, kin, max_motion_duration_s=60)
     q0 = b.read().q_rad
-    with pytest.raises(TrajectoryRejected, match=r"lasts 3\d\.\d+ s: \d+ samples of 1 ms, and the arm plays at most 30000"):
+    with pytest.raises(TrajectoryRejected, match=r"lasts 3\d\.\d+ s: \d+ samples of 1 ms, and the arm plays at most "
+                                                 r"30000"):
         ctl.move_joints(q0 + np.eye(7)[0] * 0.5, speed_scale=0.02)  # ~34 s
     assert gen3.calls_of("PlayPreComputedJointTrajectory") == []
     assert not gen3.moving

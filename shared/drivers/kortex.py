@@ -27,17 +27,17 @@ waits for ACTION_END / ACTION_ABORT on the action notification topic, polling th
 stop, the e-stop, stale feedback or a deviation from the plan abort it with Stop. The start timeout counts
 from the end of the upload. A motion stopped before ACTION_START may still start: the arm does not cancel a
 trajectory it is validating, so after that Stop the backend keeps listening until ACTION_START (then it stops
-again) or an abort, for at most `late_start_s`. `execution: speeds` streams SendJointSpeedsCommand instead, bounded: the plan's velocity
-(feed-forward) plus a proportional term on the position error, clipped at the commanded velocity scale; a
-deadman thread sends zero speeds and Stop when no fresh command came for `deadman_s` (joint speeds persist on
-the arm until Stop); a deviation beyond `limits.position_tolerance_rad` aborts. After every trajectory and
-every exception: zero speeds and Stop, always.
+again) or an abort, for at most `late_start_s`. `execution: speeds` streams SendJointSpeedsCommand instead,
+bounded: the plan's velocity (feed-forward) plus a proportional term on the position error, clipped at the
+commanded velocity scale; a deadman thread sends zero speeds and Stop when no fresh command came for
+`deadman_s` (joint speeds persist on the arm until Stop); a deviation beyond `limits.position_tolerance_rad`
+aborts. After every trajectory and every exception: zero speeds and Stop, always.
 
 E-stop and faults. `emergency_stop` → ApplyEmergencyStop (the arm stays in fault until ClearFaults, which the
 operator's clear sends; the backend then waits until the arm reports ARMSTATE_SERVOING_READY in a frame taken
-after it, at most `ready_timeout_s`, before anything moves again). A fault or hardware e-stop the arm reports (the arm state IN_FAULT, the base or an
-actuator fault bank) is reported in every reading (`MeasuredState.arm_fault`), and the controller latches the
-project's e-stop on it.
+after it, at most `ready_timeout_s`, before anything moves again). A fault or hardware e-stop the arm reports
+(the arm state IN_FAULT, the base or an actuator fault bank) is reported in every reading
+(`MeasuredState.arm_fault`), and the controller latches the project's e-stop on it.
 
 Angles. The arm reports degrees in 0…360; readings are unwrapped (shared/robot/angles.py) so continuous joints
 keep their turns, and each trajectory is shifted by whole turns so that its first sample lies in ±180°, the
