@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per episode with --services")
     p.add_argument("--out", default="outputs/eval", help="folder for results.json and the bar chart fig5.png")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--turns", action="store_true",
+                   help="instead of episodes: goal correspondence (corr@20, reg@20) with every object of the goal "
+                        "turned in place by 0/45/90/180°, over --episodes seeds of the first --task")
 
     p = sub.add_parser("arm", help="operator commands to the arm service on this host (local socket only)")
     p.add_argument("arm_command", choices=["clear-estop", "estop", "status"],
@@ -184,6 +187,14 @@ def _evaluate(args) -> int:
     cfg = evaluation.EvalConfig(deployment=args.config, sets=list(args.set), services=args.services,
                                 timeout_s=args.timeout, log_dir=str(Path(args.out) / "logs"))
     cfg.validate()
+    if args.turns:
+        rows = evaluation.turned_correspondence(range(args.seed, args.seed + args.episodes),
+                                                task=(args.task or ["rearrange"])[0], cfg=cfg)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text(out / "turns.json", json.dumps(rows, indent=1))
+        print(json.dumps(rows, indent=1) if args.json else evaluation.format_turn_table(rows))
+        return 0
     results = evaluation.evaluate(args.task or ["rearrange", "push"], args.style or ["same"], args.episodes,
                                   args.seed, methods, cfg)
     out = Path(args.out)

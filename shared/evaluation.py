@@ -377,3 +377,102 @@ def bar_chart(rows: list[dict], path) -> None:
 
 def results_json(results: list[EpisodeResult]) -> dict:
     return {"episodes": [asdict(r) for r in results], "summary": summarise(results)}
+
+
+# -- correspondence under in-plane turns ----------------------------------------------------------------------
+TURNS_DEG = (0, 45, 90, 180)
+
+
+def turned_correspondence(seeds, turns_deg=TURNS_DEG, task: str = "rearrange", cfg: EvalConfig | None = None,
+                          progress: bool = True) -> list[dict]:
+    """How well goal correspondences hold when every object of the goal is its start pose turned in place.
+
+    Per seed and turn: the task's start scene, one frame set fused into keypoints by the deployment's stages
+    (as an episode's first look), and a goal image of the same scene with each scored object turned by the
+    angle about its own vertical axis (rendered from the reference camera, camera known). The keypoints' goal
+    pixels from Eq. 9 and from the registration (descriptors turned with each pose it compares, and as they
+    are) are scored against where each keypoint truly lands. Returns one row per turn: corr@20 (Eq. 9),
+    reg@20 (registration, descriptors turned), reg@20_plain (not turned), the same per category, and the
+    keypoints counted."""
+    from tqdm import tqdm
+
+    from shared.perception.features import make_feature_backend
+    from shared.pipeline.planner import GoalModel
+    from shared.pipeline.sim_loop import SimLoopIO
+    from shared.sim.episode import build_episode_worlds
+    from shared.sim.tasks import GoalImage, apply_state, pose_to_tf, quat_mul, quat_z, true_goal_pixels
+    from shared.sim.world import SimConfig
+
+    cfg = cfg or EvalConfig()
+    sums: dict = {}
+    jobs = [(s, t) for s in seeds for t in turns_deg]
+    for seed, turn in tqdm(jobs, desc="turned goals", disable=not progress):
+        stages = stage_configs(cfg.deployment, episode_sets(cfg, task, seed, "same", "d3fields"))
+        sim = stages.sim
+        ep, world, _ = build_episode_worlds(task, seed, "same", SimConfig(
+            seed=seed, depth_noise_std_m=sim.depth_noise_std_m, depth_hole_fraction=sim.depth_hole_fraction,
+            arm_base_xyz_m=tuple(sim.arm_base_xyz_m), arm_base_rpy_rad=tuple(sim.arm_base_rpy_rad)))
+        try:
+            start = {o.name: world.object_pose(o.name) for o in world.objects}
+            start_tf = {n: pose_to_tf(*p) for n, p in start.items()}
+            turned = {n: (pos, quat_mul(quat_z(math.radians(turn)), quat)) if n in ep.scored else (pos, quat)
+                      for n, (pos, quat) in start.items()}
+            apply_state(world, turned, settle_s=0.0)  # in place, no physics: only the image is wanted
+            view = world.render("reference", noise=False)
+            goal = GoalImage(view.color, view.seg, view.intrinsics, view.world_to_camera, view.intrinsics,
+                             view.world_to_camera)
+            goal_tf = {n: pose_to_tf(*turned[n]) for n in ep.scored}
+            apply_state(world, start, settle_s=0.0)
+            seen = {}
+            io = SimLoopIO(stages, world, goal, observer=lambda stamp, rendered: seen.setdefault(stamp, rendered))
+            track = io.track_after(0, 1.0)
+            if track is None:
+                continue
+            names = _instance_objects(track, seen[track.stamp_ns], world)
+            sel = np.array([names.get(int(k)) in ep.scored for k in track.instance])
+            if not sel.any():
+                continue
+            objs = [names[int(k)] for k in track.instance[sel]]
+            true_uv = true_goal_pixels(np.asarray(track.points, float)[sel], objs, start_tf, goal_tf,
+                                       goal.intrinsics, goal.world_to_camera)
+            backend = make_feature_backend(stages.planner.features) if stages.planner.features != "color" else None
+            found = {}
+            for key, turn_descriptors in (("reg", True), ("reg_plain", False)):
+                model = GoalModel(dataclasses.replace(stages.planner, turn_descriptors=turn_descriptors),
+                                  io.goal(), backend)
+                eq9, reg = model.goal_pixels(track)
+                found["corr"] = eq9.uv[sel]
+                if reg is not None:
+                    found[key] = reg.uv[sel]
+            categories = np.array([next(o.category for o in world.objects if o.name == n) for n in objs])
+            row = sums.setdefault(turn, {})
+            for key, uv in found.items():
+                hit = np.linalg.norm(uv - true_uv, axis=1) <= 20.0
+                for group in ("all", *np.unique(categories)):
+                    m = np.ones(len(hit), bool) if group == "all" else categories == group
+                    acc = row.setdefault((key, str(group)), [0, 0])
+                    acc[0] += int(hit[m].sum())
+                    acc[1] += int(m.sum())
+        finally:
+            world.close()
+    rows = []
+    for turn in turns_deg:
+        acc = sums.get(turn, {})
+        row = {"turn_deg": turn, "keypoints": acc.get(("corr", "all"), [0, 0])[1]}
+        for (key, group), (hit, n) in sorted(acc.items()):
+            row[f"{key}@20" if group == "all" else f"{key}@20[{group}]"] = round(hit / n, 3) if n else None
+        rows.append(row)
+    return rows
+
+
+def format_turn_table(rows: list[dict]) -> str:
+    """The turned-goal rows as a text table: Eq. 9 and the registration (turned / plain descriptors), overall
+    and per category."""
+    cats = sorted({k[k.index("[") + 1:-1] for r in rows for k in r if "[" in k})
+    head = ["turn", "keypoints", "corr@20", "reg@20", "reg@20 plain"] + [f"reg@20 {c}" for c in cats]
+    lines = ["  ".join(f"{h:>12}" for h in head)]
+    for r in rows:
+        vals = [f"{r['turn_deg']}°", r["keypoints"], r.get("corr@20"), r.get("reg@20"), r.get("reg_plain@20")]
+        vals += [r.get(f"reg@20[{c}]") for c in cats]
+        lines.append("  ".join(f"{'-' if v is None else v:>12}" for v in vals))
+    return "\n".join(lines)

@@ -193,6 +193,36 @@ def test_daisy_matches_a_shifted_brighter_view():
     assert (err <= 3.0).mean() >= 0.95  # a cell is ~4 px: the nearest one is at most 2.9 px away
 
 
+@pytest.mark.parametrize("turn_deg", [90, -90, 180, 45])
+def test_daisy_descriptors_turn_with_the_image_by_their_rule(turn_deg):
+    """The texture turned by turn_deg about the image centre (from +u towards +v): a cell's descriptor in the
+    turned image is the original cell's descriptor turned by `DaisyFeatures.turned` (exactly at multiples of
+    90°, up to resampling at 45°), and far from it as it is."""
+    import cv2
+
+    img = _texture(256, 256)
+    fb = DaisyFeatures()
+    rot = cv2.getRotationMatrix2D((127.5, 127.5), -turn_deg, 1.0)  # OpenCV's angle turns from +u towards −v
+    f0 = fb.extract(img).feats
+    f1 = fb.extract(cv2.warpAffine(img, rot, (256, 256), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REFLECT)).feats
+    turned = fb.turned(f0, np.radians(turn_deg))
+    assert turned.shape == f0.shape
+    d_turned, d_plain = [], []
+    for i in range(20, 44):  # cells away from the borders: cell (i, j) describes pixel (4j + 1.5, 4i + 1.5)
+        for j in range(20, 44):
+            u, v = rot @ np.array([4 * j + 1.5, 4 * i + 1.5, 1.0])
+            ii, jj = int(round((v - 1.5) / 4)), int(round((u - 1.5) / 4))
+            d_turned.append(np.linalg.norm(turned[i, j] - f1[ii, jj]))
+            d_plain.append(np.linalg.norm(f0[i, j] - f1[ii, jj]))
+    exact = turn_deg % 90 == 0
+    assert np.mean(d_turned) < (0.01 if exact else 0.25 * np.mean(d_plain)), (np.mean(d_turned), np.mean(d_plain))
+    assert np.mean(d_plain) > 0.2
+    np.testing.assert_array_equal(fb.turned(f0, 0.0), f0)
+    with pytest.raises(ValueError, match="202 channels"):
+        fb.turned(f0[..., :10], 1.0)
+
+
 @pytest.mark.parametrize("backend", [DaisyFeatures, ClassicalFeatures])
 def test_map_cells_sit_at_corner_aligned_pixels(backend):
     """Cell (i, j) describes pixel (j·(W − 1)/(w − 1), i·(H − 1)/(h − 1)), fractional in general: the

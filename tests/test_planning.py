@@ -398,6 +398,42 @@ def test_registration_features_decide_what_the_silhouette_cannot():
     assert set(regs) == {1} and (corr.confidence[:len(keys)] > 0.5).all() and not corr.confidence[len(keys):].any()
 
 
+@pytest.mark.parametrize("turn", [0.6, 0.6 + math.pi])
+def test_registration_turns_descriptors_that_turn_with_the_image(turn):
+    """A box's two 180° turns have one silhouette, and its descriptor (the image direction of its long axis, a
+    unit vector) is the same all over it: compared as they are, the turns tie. Turned with each pose by the
+    backend's rule (here: rotate the vector by the image angle), only the true turn matches the goal."""
+    from shared.core.correspondence import register_planar
+
+    half = (0.04, 0.02, 0.02)
+    dense, keys = box_keypoints((0.0, 0.1), half, 3000, 1), box_keypoints((0.0, 0.1), half, 80, 3)
+    pivot = keys[:, :2].mean(0)
+    true = planar_matrix(np.array([turn]), np.array([[-0.06, -0.1]]), pivot[None])[0]
+    moved_dense = dense @ true[:3, :3].T + true[:3, 3]
+
+    def image_direction(points, axis_xy):
+        ends = np.array([[*points[:, :2].mean(0), 0.02], [*(points[:, :2].mean(0) + 0.05 * axis_xy), 0.02]])
+        uv = project(ends, K_REF, T_REF)[0]
+        return (uv[1] - uv[0]) / np.linalg.norm(uv[1] - uv[0])
+
+    h, w = 120, 160
+    gmap = np.zeros((h, w, 2))
+    uv, _ = project(moved_dense, K_REF, T_REF)
+    cells = np.rint(uv * [(w - 1) / 639, (h - 1) / 479]).astype(int)
+    gmap[cells[:, 1], cells[:, 0]] = image_direction(moved_dense, true[:2, 0])
+    feats = np.repeat(image_direction(keys, np.array([1.0, 0.0]))[None], len(keys), 0)
+    seen = []
+
+    def rotate(kf, angle):
+        seen.append(angle)
+        c, s = math.cos(angle), math.sin(angle)
+        return kf @ np.array([[c, -s], [s, c]]).T
+
+    reg = register_planar(keys, _mask_of(moved_dense), K_REF, T_REF, features=[(feats, gmap, 100.0, rotate)])
+    assert reg.hypotheses >= 2 and len(seen) >= 2  # both turns compared, each with its own turn of the descriptors
+    assert abs(math.remainder(reg.theta - turn, 2 * math.pi)) < math.radians(5), (reg.theta, turn)
+
+
 # -- grasps, and what the planner does when it cannot pick ------------------------------------------------------
 def test_grasps_close_across_the_part_between_the_fingers(arm):
     kin, monitor = arm

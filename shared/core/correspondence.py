@@ -237,14 +237,16 @@ class _PlanarProblem:
         self.cover_sq = (self.cover_rel ** 2).sum(1)
         self.cap = float(cap_px)
         self.features = []
-        for kf, gmap, weight in features or ():
+        for term in features or ():
+            kf, gmap, weight = term[:3]
+            turn = term[3] if len(term) > 3 else None
             kf = np.asarray(kf, np.float64)
             gmap = np.asarray(gmap, np.float64)
             if kf.shape != (len(self.points), gmap.shape[-1]):
                 raise ValueError(f"keypoint features must be ({len(self.points)}, {gmap.shape[-1]}), got {kf.shape}")
             h, w = gmap.shape[:2]
             scale = np.array([(w - 1) / max(self.W - 1, 1), (h - 1) / max(self.H - 1, 1)])
-            self.features.append((kf, gmap, float(weight), scale))
+            self.features.append((kf, gmap, float(weight), scale, turn))
 
     def uv(self, x: np.ndarray) -> np.ndarray:
         c, s = np.cos(x[:, 0])[:, None], np.sin(x[:, 0])[:, None]
@@ -263,12 +265,30 @@ class _PlanarProblem:
         d2 = (self.cover_sq[None, :, None] + (rel * rel).sum(-1)[:, None, :] - 2 * cross).min(2)
         return outside.mean(1) + np.minimum(np.maximum(d2, 0), self.cap ** 2).mean(1)
 
-    def feature(self, uv: np.ndarray) -> np.ndarray:
+    def feature(self, uv: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """The feature cost of keypoint pixels uv (B, n, 2); with the motion x (3,) that put them there, a
+        term with a turn rule compares the keypoints' descriptors turned as the motion turns them in the
+        goal image (`image_turn`), so a descriptor that is not rotation invariant still matches a part the
+        goal shows turned."""
         out = np.zeros(len(uv))
-        for kf, gmap, weight, scale in self.features:
+        for kf, gmap, weight, scale, turn in self.features:
+            if turn is not None and x is not None:
+                kf = np.asarray(turn(kf, self.image_turn(x)), np.float64)
             g = _bilinear(gmap, uv * scale)
             out += weight * np.linalg.norm(g - kf[None], axis=-1).mean(1)
         return out
+
+    def image_turn(self, x: np.ndarray) -> float:
+        """The angle (rad, image axes from +u towards +v) by which the motion x (3,) turns the instance's
+        appearance in the goal image, measured at its moved centroid: the turn of a short horizontal
+        segment's image under the motion."""
+        z = float(np.median(self.points[:, 2]))
+        centre = self.pivot + x[1:]
+        c, s = math.cos(x[0]), math.sin(x[0])
+        ends = np.array([[*centre, z], [*(centre + [0.05, 0.0]), z], [*(centre + [0.05 * c, 0.05 * s]), z]])
+        uv = project(ends, self.K, self.T)[0]
+        a, b = uv[1] - uv[0], uv[2] - uv[0]
+        return float(math.atan2(a[0] * b[1] - a[1] * b[0], a @ b))
 
     def refine(self, x0, rng, samples, iterations, std) -> tuple[np.ndarray, float]:
         """CEM on the silhouette cost from x0 (3,)."""
@@ -304,7 +324,10 @@ def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.nd
 
     points (n, 3) world metres (n ≥ 3), goal_mask (H, W) bool in the goal image, intrinsics (3, 3) and
     world_to_camera (4, 4) of the goal's reference camera. features: (keypoint features (n, C), goal map
-    (h, w, C) corner-aligned with the image, weight px² per unit of distance) terms. allowed (H, W) bool:
+    (h, w, C) corner-aligned with the image, weight px² per unit of distance[, turn]) terms; turn(feats,
+    angle_rad), where given, turns the keypoints' descriptors as an image turn by angle_rad would (a
+    FeatureBackend's `turned`), and each pose is compared with them turned as it turns the instance in the
+    goal image. allowed (H, W) bool:
     pixels where a keypoint may fall without penalty besides the mask (other instances' goal masks, which
     can hide part of this one). Search: n_theta turns, each with its translation refined on the silhouette
     from the mask centroid; the turns at local minima within 1.5 × the best + ambiguity_px2 are refined
@@ -334,7 +357,7 @@ def register_planar(points: np.ndarray, goal_mask: np.ndarray, intrinsics: np.nd
     for i in minima:
         x, sil = pb.refine(coarse[i][0], rng, 48, 4, (math.radians(4), 0.006, 0.006))
         uv = pb.uv(x[None])
-        feat = float(pb.feature(uv)[0]) if pb.features else 0.0
+        feat = float(pb.feature(uv, x)[0]) if pb.features else 0.0
         if best is None or sil + feat < best[1] + best[2]:
             best = (x, sil, feat, uv[0])
     x, sil, feat, uv = best
@@ -347,7 +370,7 @@ def registered_correspondences(points: np.ndarray, instance: np.ndarray, instanc
                                misfit_px2: float = 400.0, seed: int = 0, occluders=None, priors=None, **kwargs):
     """`register_planar` for every instance that has a goal mask → (GoalCorrespondence with the registered
     goal pixels, {instance: Registration}). features: (keypoint features (N, C) of all keypoints, goal map,
-    weight) terms; occluders: goal masks (H, W) bool of everything that may hide an instance in the goal
+    weight[, turn]) terms; occluders: goal masks (H, W) bool of everything that may hide an instance in the goal
     image (default: the other instances' masks); priors: {instance: prior_theta} (see register_planar).
     Confidence: misfit_px2 / (misfit_px2 + silhouette cost),
     near 1 for a good fit; 0 for an instance without a goal mask (empty or not in the dict)."""
@@ -366,7 +389,7 @@ def registered_correspondences(points: np.ndarray, instance: np.ndarray, instanc
             [np.asarray(m, bool) for m in occluders]
         allowed = np.logical_or.reduce(others) if others else None
         reg = register_planar(points[idx], masks[k], intrinsics, world_to_camera,
-                              [(np.asarray(f)[idx], g, w) for f, g, w in features], allowed, seed=seed + k,
+                              [(np.asarray(t[0])[idx], *t[1:]) for t in features], allowed, seed=seed + k,
                               prior_theta=(priors or {}).get(k), **kwargs)
         if reg is None:
             continue

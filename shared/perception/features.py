@@ -79,6 +79,11 @@ class FeatureBackend(abc.ABC):
     def extract(self, rgb: np.ndarray) -> FeatureResult:
         """Descriptors of one RGB uint8 image (H, W, 3)."""
 
+    # Descriptors that are not rotation invariant but rotate by a known rule say so here: turned(feats,
+    # angle_rad) is what feats (..., C) become when the image content turns by angle_rad about each point
+    # (image axes, from +u towards +v). None: no such rule (the registration then compares them as they are).
+    turned = None
+
 
 class ClassicalFeatures(FeatureBackend):
     """Weight-free descriptors on a grid `stride` pixels apart. Channels: Lab colour at two blurs (6),
@@ -179,6 +184,28 @@ class DaisyFeatures(FeatureBackend):
     @property
     def channels(self) -> int:
         return self.orientations * (1 + self.rings * self.ring_points) + 2
+
+    def turned(self, feats: np.ndarray, angle_rad: float) -> np.ndarray:
+        """feats (..., channels) as the image turned by angle_rad about each cell would give them, to the
+        nearest step the layout can represent: each histogram's orientation bins shift by the turn in steps of
+        2π/orientations, and each ring's points by the turn in steps of 2π/ring_points (the content at ring
+        angle a moves to a + angle). Chroma and the norm do not change; exact for multiples of 45° with the
+        default layout (8 orientations, 8 ring points), up to resampling."""
+        feats = np.asarray(feats)
+        if feats.shape[-1] != self.channels:
+            raise ValueError(f"DAISY features have {self.channels} channels, got {feats.shape[-1]}")
+        shift_o = int(round(angle_rad / (2 * np.pi / self.orientations))) % self.orientations
+        shift_r = int(round(angle_rad / (2 * np.pi / self.ring_points))) % self.ring_points
+        if not shift_o and not shift_r:
+            return feats
+        lead = feats.shape[:-1]
+        hist = feats[..., :-2].reshape(*lead, 1 + self.rings * self.ring_points, self.orientations)
+        hist = np.roll(hist, shift_o, axis=-1)
+        centre, rings = hist[..., :1, :], hist[..., 1:, :].reshape(*lead, self.rings, self.ring_points,
+                                                                   self.orientations)
+        rings = np.roll(rings, shift_r, axis=-2).reshape(*lead, self.rings * self.ring_points, self.orientations)
+        out = np.concatenate([centre, rings], axis=-2).reshape(*lead, -1)
+        return np.concatenate([out, feats[..., -2:]], axis=-1)
 
     @property
     def sigmas(self) -> list[float]:

@@ -54,6 +54,9 @@ class PlannerServiceConfig:
     # without masks: Eq. 9 per keypoint alone.
     registration: bool = True
     feature_weight: float = 100.0  # px² per unit of descriptor distance in the registration's score
+    # Each pose the registration compares turns the keypoints' descriptors as it turns the part in the goal
+    # image, where the feature backend knows how (DAISY: not rotation invariant, but it turns by a rule).
+    turn_descriptors: bool = True
     # The goal camera as given (a user's approximate calibration) corrected once per goal against the static
     # scene the rig's cameras see (shared.core.correspondence.refine_goal_camera): one frame set of `cameras`,
     # waited for at most frames_timeout_s (without one the camera is used as given).
@@ -184,6 +187,7 @@ class GoalModel:
     def __init__(self, cfg: PlannerServiceConfig, goal: Goal, backend=None):
         self.goal = goal
         self.registration, self.feature_weight = cfg.registration, cfg.feature_weight
+        self.turn = backend.turned if backend is not None and cfg.turn_descriptors else None
         # The goal camera the cost uses: as given, until refine_camera corrects it.
         self.intrinsics = np.asarray(goal.intrinsics, np.float64)
         self.world_to_camera = np.asarray(goal.world_to_camera, np.float64)
@@ -273,7 +277,8 @@ class GoalModel:
         if self.registration and masks and any(m.any() for m in masks.values()):
             reg, self.registrations = registered_correspondences(
                 track.points, track.instance, masks, self.intrinsics, self.world_to_camera,
-                [(feats, self.feats, self.feature_weight)], occluders=[self.goal.label_map > 0], priors=priors)
+                [(feats, self.feats, self.feature_weight, self.turn)], occluders=[self.goal.label_map > 0],
+                priors=priors)
         return eq9, reg
 
     def _check(self, track: Track) -> None:
