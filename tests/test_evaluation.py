@@ -126,3 +126,15 @@ def test_a_closed_loop_episode_reaches_its_goal(short_episodes, task):
     assert "planned" in res.trace[0] if task == "rearrange" else "planned" not in res.trace[0]
     first = res.trace[0]
     assert first["error_mm"] < 0.5 * np.hypot(first["before"][0] - first["goal"][0], first["before"][1] - first["goal"][1])
+
+
+def test_turned_goal_correspondence_is_scored_against_where_each_keypoint_lands():
+    """One seed, the goal turned by 0° and 180° in place: a row per turn, every scored keypoint counted; at
+    0° the registration puts the keypoints where they are (the goal is the start scene)."""
+    rows = evaluation.turned_correspondence([11], turns_deg=(0, 180), progress=False)
+    assert [r["turn_deg"] for r in rows] == [0, 180]
+    assert all(r["keypoints"] >= 60 for r in rows), rows
+    for r in rows:
+        assert all(0.0 <= v <= 1.0 for k, v in r.items() if "@" in k and v is not None), r
+    assert rows[0]["reg@20"] >= 0.9 and "reg_plain@20" in rows[0], rows[0]
+    assert "reg@20" in evaluation.format_turn_table(rows) and "180°" in evaluation.format_turn_table(rows)
