@@ -233,6 +233,29 @@ def test_refused_commands_never_move_the_arm(arm_world):
         ctl.command_gripper(0.5)
 
 
+def test_an_in_process_world_waits_for_a_held_up_controller(arm_world):
+    """The in-process arm's clock is the world's: while the host holds the control loop up (here 0.3 s of
+    wall time at tick 40, beyond the watchdog's timeout) the physics stands still too, so the motion goes on."""
+    import time
+
+    world, _, kin = arm_world
+    ctl = ArmController(SimWorldArm(world), kin)
+    assert ctl.watchdog.timeout_s < 0.3
+    q1 = world.arm_state().q_rad.copy()
+    q1[0] += 0.3
+    ticks = [0]
+
+    def held_up():
+        ticks[0] += 1
+        if ticks[0] == 40:
+            time.sleep(0.3)
+        return None
+
+    rep = ctl.move_joints(q1, speed_scale=0.5, interrupt=held_up)
+    assert rep.completed, rep.reason
+    assert abs(world.arm_state().q_rad[0] - q1[0]) < 0.02
+
+
 def test_a_stalled_control_loop_stops_the_motion(arm_world):
     world, _, kin = arm_world
     now = [0.0]

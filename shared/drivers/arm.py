@@ -18,10 +18,15 @@ from shared.robot.safety import SafetyLimits, StateFault, StateMonitor
 
 
 class SimWorldArm(ArmBackend):
-    """The arm of an in-process SimWorld; `advance` steps its physics."""
+    """The arm of an in-process SimWorld; `advance` steps its physics. Its `clock` is the world's simulated
+    time, so the controller's deadlines (watchdog, state freshness) count what the world lived through: the
+    physics stands still while the process is held up, and a loaded host is then no stall of the arm."""
 
     def __init__(self, world):
         self.world = world
+
+    def clock(self) -> float:
+        return float(self.world.data.time)
 
     def read(self) -> MeasuredState:
         s = self.world.arm_state()
