@@ -490,6 +490,34 @@ def test_pick_place_mode_pushes_what_it_cannot_pick(arm):
     assert planner.plan(box, np.ones(len(box), int), cost, HOME_Q, push_only=[1]).action_type == ACTION_PUSH
 
 
+@pytest.mark.parametrize("defer_near_px, first", [(10.0, 2), (0.0, 3)])
+def test_a_correction_near_its_goal_waits_while_room_can_be_made_for_an_instance_far_off(arm, defer_near_px,
+                                                                                          first):
+    """Instance 1 is 126 px from its goal, where instance 2 stands; instance 3 is 8 px from its own and can
+    be corrected clear of everything. Within defer_near_px (10 px) the correction waits: instance 2 is moved
+    aside for instance 1 first. With 0 the clear correction comes first, as it would for ever while execution
+    noise kept instance 3 just above the tolerance."""
+    kin, monitor = arm
+    a = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    b = box_keypoints((-0.1, -0.1), (0.025, 0.02, 0.025), seed=1)  # stands where a must go; no goal of its own
+    c = box_keypoints((-0.2, 0.2), (0.025, 0.02, 0.025), seed=2)
+    pts, inst = np.vstack([a, b, c]), np.repeat([1, 2, 3], [len(a), len(b), len(c)])
+    motions = [planar_matrix(np.array([0.0]), np.array([d]), p[:, :2].mean(0)[None])[0]
+               for d, p in (([-0.1, -0.2], a), ([0.0, 0.0], b), ([0.02, 0.0], c))]
+    uv = np.vstack([project(p @ m[:3, :3].T + m[:3, 3], K_REF, T_REF)[0] for p, m in zip((a, b, c), motions)])
+    cost = ReprojectionCost(K_REF, T_REF, uv, np.r_[np.ones(len(a)), np.zeros(len(b)), np.ones(len(c))])
+    rms = {k: np.sqrt(v[0]) for k, v in cost.instance_costs(pts, inst).items()}
+    assert rms[1] > 100 and 6.0 < rms[3] < 10.0, rms  # above the default tolerance, within defer_near_px
+    planner = Planner(kin, monitor, PlannerConfig(seed=0, defer_near_px=defer_near_px))
+    res = planner.plan(pts, inst, cost, HOME_Q)
+    assert res.status == "action" and int(round(res.actions[0, 0])) == first, res.notes
+    if first == 2:
+        assert any("moved aside for instance 1" in n for n in res.notes)
+    assert_safe(kin, monitor, res, planner)
+    with pytest.raises(ValueError, match="defer_near_px"):
+        PlannerConfig(defer_near_px=-1.0).validate()
+
+
 def test_an_instance_in_the_way_is_moved_aside(arm):
     kin, monitor = arm
     a = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))

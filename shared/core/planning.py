@@ -326,6 +326,7 @@ class PlannerConfig:
     iterations: int = 4
     elite_fraction: float = 0.15
     tolerance_px: float = 6.0
+    defer_near_px: float = 10.0  # corrections of instances within this RMS error wait for the ones farther off
     min_gain_px: float = 1.0
     seed: int = 0
     # Rigid alignment of the correspondences (the optimiser's initialisation).
@@ -377,6 +378,8 @@ class PlannerConfig:
             raise ValueError("need samples ≥ 4, iterations ≥ 1, elite_fraction in (0, 1]")
         if self.tolerance_px <= 0 or self.push_horizon < 1 or self.max_safety_candidates < 1:
             raise ValueError("tolerance_px > 0, push_horizon ≥ 1 and max_safety_candidates ≥ 1 required")
+        if self.defer_near_px < 0:
+            raise ValueError(f"defer_near_px must be ≥ 0, got {self.defer_near_px}")
 
 
 @dataclass
@@ -682,6 +685,17 @@ class Planner:
         pushing an instance that cannot be picked; a placement that overlaps another instance."""
         c = self.cfg
         options, blocked, pushable, notes = self._pick_place_options(points, instance, cost_fn, aligns, push_only)
+        # Corrections of instances already near their goal wait while one farther off can be placed, or
+        # room made for it: chosen first (each clear of the others), they would take every action while
+        # execution noise keeps them just above the tolerance, and the far instance never moves.
+        far = {k: o for k, o in options.items() if math.sqrt(max(o["now"], 0.0)) > c.defer_near_px}
+        if far and len(far) < len(options):
+            res = self._sequence_pick_place(far, points, instance, cost_fn, q0, (False,), notes)
+            if res.status == "action":
+                return res
+            aside = self._make_room(far, blocked, points, instance, cost_fn, aligns, q0, list(res.notes), push_only)
+            if aside is not None:
+                return aside
         res = self._sequence_pick_place(options, points, instance, cost_fn, q0, (False,), notes)
         if res.status == "action":
             return res
