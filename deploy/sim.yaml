@@ -50,5 +50,7 @@ processes:
     # longer than the one before it still reads as a motion the arm can make at 0.7 of the speed limits (over
     # 50 ms, ~0.15 s: a deployment beside two other jobs latched false state faults). Jumps no arm makes are
     # still caught, and the tracking error bounds the rest. At 0.7 of the speed limits the simulated wrist
-    # lags its target by less than the 0.35 rad it may.
-    set: [speed_scale=0.7, backend.wait_s=60, limits.state_slack_rad=0.08, limits.state_window_s=0.25]
+    # lags its target by less than 0.35 rad on a quiet host; a simulator held up 0.4 s by other jobs lags
+    # more, so the simulated rig allows 0.5 rad (a stuck or blocked arm still faults within a second).
+    set: [speed_scale=0.7, backend.wait_s=60, limits.state_slack_rad=0.08, limits.state_window_s=0.25,
+          limits.max_tracking_error_rad=0.5]
