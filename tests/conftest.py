@@ -51,6 +51,19 @@ def put_blocking(session, key: str, msg) -> None:
     session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
 
+class Lossless:
+    """A publisher (`publish(key, msg)`, as a Bus has) whose puts block rather than drop when the link is busy:
+    for a test's one-off frame sets, which `shared.node.publish_frame` would otherwise send as a droppable
+    sensor stream (a camera's stream may drop frames, a test that waits for its one set may not). Takes a
+    Bus or a zenoh session."""
+
+    def __init__(self, bus_or_session):
+        self.session = getattr(bus_or_session, "session", bus_or_session)
+
+    def publish(self, key: str, msg) -> None:
+        put_blocking(self.session, key, msg)
+
+
 def wait_meshed(session, hub_session, timeout_s: float = 15.0) -> bool:
     """Wait until a peer `session` that connected to `hub_session` has its own link to the hub and to every
     other peer the hub has (gossip builds these links). Before that, a subscription it heard of through the

@@ -801,8 +801,10 @@ def test_what_is_sent_stays_within_kinovas_acceleration_limits_and_the_precomput
 
 @pytest.mark.parametrize("why", ["stop", "start timeout"])
 def test_a_motion_abandoned_before_action_start_is_stopped_again_when_the_arm_starts_it(rig, why):
-    gen3 = rig.arm(validate_s=0.15)  # the arm takes 150 ms to validate before it starts
-    b = rig.backend(gen3, start_timeout_s=0.05, late_start_s=1.0)
+    # The arm takes 0.6 s to validate before it starts: well past the start timeout even for a backend
+    # thread a loaded host holds up for half a second.
+    gen3 = rig.arm(validate_s=0.6)
+    b = rig.backend(gen3, start_timeout_s=0.05, late_start_s=1.5)
     q0 = b.read().q_rad
     request = _request(q0, np.eye(7)[0] * 0.3)
 
@@ -813,7 +815,7 @@ def test_a_motion_abandoned_before_action_start_is_stopped_again_when_the_arm_st
     assert not out.completed
     assert out.reason == ("stop commanded" if why == "stop" else "the arm did not start the trajectory within 0.05 s")
     play = gen3.calls_of("PlayPreComputedJointTrajectory")[0]
-    started_at = play.t + 0.15
+    started_at = play.t + 0.6
     # The arm started it after it had been stopped, and the backend, still listening, stopped it again.
     assert any(c.t >= started_at for c in gen3.calls_of("Stop")), [c.t - started_at for c in gen3.calls_of("Stop")]
     gen3.clock.sleep(0.3)  # long enough for the trajectory to be well under way, were it playing

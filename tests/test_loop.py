@@ -22,7 +22,7 @@ from shared.deployment import load_deployment, unproduced_inputs
 from shared.messages import (ArmCommand, ArmState, ErrorReport, Goal, Heartbeat, KeypointSet, LoopStatus,
                              RgbdFrame, Track)
 from shared.node import publish_frame
-from tests.conftest import free_port, wait_for, wait_subscribed
+from tests.conftest import Lossless, free_port, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 SEC = 1_000_000_000
@@ -598,8 +598,8 @@ def test_fusion_goes_on_when_a_camera_restarts_its_counter(services, synth_scene
         def send(seq):
             stamp = time.time_ns()
             for v, s in zip(views, segs):
-                publish_frame(hub.bus, "restart", seq, stamp, v.camera_id, v.color, v.depth_m, v.intrinsics,
-                              v.world_to_camera, s)
+                publish_frame(Lossless(hub.bus), "restart", seq, stamp, v.camera_id, v.color, v.depth_m,
+                              v.intrinsics, v.world_to_camera, s)
             return stamp
 
         first = send(500)

@@ -26,7 +26,7 @@ from shared.recording.mcapio import (RecordingError, RecordingWriter, WriterConf
 from shared.recording.recorder import Recorder
 from shared.recording.replay import count, inspect, remap_key, replay, select
 from shared.recording.timerange import TimeRangeError, format_instant, parse_time_range
-from tests.conftest import free_port, wait_for, wait_meshed, wait_queryable, wait_subscribed
+from tests.conftest import Lossless, free_port, wait_for, wait_meshed, wait_queryable, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
 RIG = "rec"
@@ -270,17 +270,6 @@ def test_retarget_keeps_arrays_bit_for_bit():
                   world_to_camera=np.eye(4))
     g = decode(retarget(encode(f), "b"))
     assert g.rig == "b" and g.seq == 3 and np.array_equal(g.color, f.color) and encode(g) == retarget(encode(f), "b")
-
-
-class Lossless:
-    """A publisher for one-off frame sets: puts that block rather than drop when the link is busy (a camera's
-    stream may drop frames, a test's three sets may not)."""
-
-    def __init__(self, bus: Bus):
-        self.session = bus.session
-
-    def publish(self, key: str, msg) -> None:
-        self.session.put(key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 def small(views, segs, f: int = 4):

@@ -20,7 +20,7 @@ from shared import keys, messages
 from shared.deployment import Port, manifests
 from shared.messages import ArmCommand, FeatureMap, Goal, Heartbeat, KeypointSet, LoopStatus, RgbdFrame, Track
 from shared.node import publish_frame
-from tests.conftest import put_blocking, wait_for, wait_queryable, wait_subscribed
+from tests.conftest import Lossless, put_blocking, wait_for, wait_queryable, wait_subscribed
 from tests.test_loop import Hub, Services, _frames, _keypoints, services  # noqa: F401 (a fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -193,11 +193,11 @@ class Rig:
         ex = Extractor(ExtractorConfig(features={"type": "daisy", "stride": 8}))
         stamp = time.time_ns()
         for v, seg in zip(views, segs):
-            publish_frame(self.hub.bus, self.rig, 3, stamp, v.camera_id, v.color, v.depth_m, v.intrinsics,
-                                  v.world_to_camera, seg)
+            publish_frame(Lossless(self.hub.bus), self.rig, 3, stamp, v.camera_id, v.color, v.depth_m,
+                          v.intrinsics, v.world_to_camera, seg)
             fmap = ex(RgbdFrame(rig=self.rig, seq=3, stamp_ns=stamp, camera_id=v.camera_id, color=v.color,
                                 depth=v.depth_m, intrinsics=v.intrinsics, world_to_camera=v.world_to_camera))[0]
-            self.hub.bus.publish(keys.features(self.rig, v.camera_id), fmap)
+            Lossless(self.hub.bus).publish(keys.features(self.rig, v.camera_id), fmap)
         assert wait_for(lambda: len(sets) >= 1, 90), self.hub.errors_from("fusion")
         assert sets[0].stamp_ns == stamp and len(sets[0].points) > 0
 

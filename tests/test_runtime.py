@@ -15,7 +15,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
 from shared.messages import ErrorReport, Heartbeat, KeypointSet
-from tests.conftest import free_port, wait_for
+from tests.conftest import Lossless, free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 NUMERIC_SERVICES = ("arm", "camera", "extractor", "fusion", "planner", "sim", "tracker", "viewer")
@@ -157,8 +157,8 @@ def test_a_frame_set_sent_right_after_the_first_ok_heartbeat_is_fused(monkeypatc
         stamp = time.time_ns()
         labels = {i: f"object_{i}" for i in range(1, scene.num_instances + 1)}
         for v, seg in zip(views, segs):
-            publish_frame(hub, RIG, 1, stamp, v.camera_id, v.color, v.depth_m, v.intrinsics, v.world_to_camera,
-                          seg=seg.astype(np.int32), labels=labels)
+            publish_frame(Lossless(hub), RIG, 1, stamp, v.camera_id, v.color, v.depth_m, v.intrinsics,
+                          v.world_to_camera, seg=seg.astype(np.int32), labels=labels)
         assert wait_for(lambda: got or errors, 120), "the frame set sent at the first ok heartbeat was not fused"
         assert got, f"the frame set was reported instead of fused: {errors}"
         assert got[0].stamp_ns == stamp and set(np.unique(got[0].instance)) == {1, 2, 3}
