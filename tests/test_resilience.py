@@ -391,7 +391,9 @@ def test_the_pipeline_resumes_after_fusion_then_the_camera_is_killed_and_restart
         assert before > 1
         camera = start("camera", *camera_args)
         assert wait_for(lambda: [f for f in frames if f[2] > killed_ns], 60), logs()
-        assert min(seq for _, seq, stamp in frames if stamp > killed_ns) == 1  # it did restart its counter
+        # It restarted its counter: its frames number from 1 again (the first may be dropped on the way here:
+        # frames are a droppable stream, and a loaded host drops), far below where the old camera was.
+        assert min(seq for _, seq, stamp in frames if stamp > killed_ns) < before
         assert wait_for(lambda: newer(sets, killed_ns) and newer(tracks, killed_ns), 60), logs()
         assert fusion.alive() and tracker.alive()
         # The tracker was never restarted: its heartbeat's uptime runs on across both kills.

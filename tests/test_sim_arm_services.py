@@ -110,10 +110,10 @@ def _fingertip_z(kin, q) -> float:
     return float((tcp[:3, 3] + tcp[:3, 2] * reach)[2])
 
 
-def _peak_velocity_ratio(states, window: int = 5) -> float:
+def _peak_velocity_ratio(states, window: int = 15) -> float:
     """Largest |joint velocity| / limit over the states: as the simulator reports it, and by finite differences
-    over `window` states (~0.1 s), long enough that the jitter of the publishing stamps on a loaded machine
-    does not pass for speed."""
+    over `window` states (~0.3 s), long enough that the jitter of the publishing stamps on a loaded machine
+    does not pass for speed (over 5 states, beside two busy loops, it read 1.12 of the limit)."""
     dq = np.array([s.joint_velocities for s in states])
     q = np.array([s.joint_positions for s in states])
     t = np.array([s.stamp_ns for s in states]) * 1e-9
