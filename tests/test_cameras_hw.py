@@ -12,7 +12,7 @@ import pytest
 
 from shared.drivers.calibration import CalibrationError, load_world_to_camera
 from shared.drivers.camera import make_backend
-from shared.drivers.realsense import CameraUnavailable
+from shared.drivers.camera_base import CameraUnavailable
 
 FAKE_DIR = Path(__file__).parent / "fake_cameras"
 POSE = np.array([[0.0, -1.0, 0.0, 0.1], [1.0, 0.0, 0.0, -0.2], [0.0, 0.0, 1.0, 0.8], [0.0, 0.0, 0.0, 1.0]])

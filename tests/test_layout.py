@@ -105,6 +105,44 @@ def test_imports_point_down():
     assert not found, "layout violations:\n" + "\n".join(found)
 
 
+def import_cycles() -> list[list[str]]:
+    """Every cycle of project modules importing each other (lazy imports included), each as its modules in
+    import order: a shared part belongs in a module of its own that both import."""
+    files = {module_name(p): p for p in project_files()}
+    graph = {m: sorted({i for _, i in imports_of(p) if i in files and i != m}) for m, p in files.items()}
+    cycles, state = [], {}
+
+    def visit(m, stack):
+        state[m] = "open"
+        stack.append(m)
+        for n in graph[m]:
+            if state.get(n) == "open":
+                cycles.append(stack[stack.index(n):] + [n])
+            elif n not in state:
+                visit(n, stack)
+        stack.pop()
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [])
+    return cycles
+
+
+def test_no_module_cycles():
+    found = import_cycles()
+    assert not found, "modules that import each other:\n" + "\n".join(" → ".join(c) for c in found)
+
+
+def test_the_cycle_check_finds_a_lazy_mutual_import(tmp_path, monkeypatch):
+    fake = tmp_path / "repo"
+    (fake / "shared" / "core").mkdir(parents=True)
+    (fake / "shared" / "core" / "a.py").write_text("from shared.core.b import g\n")
+    (fake / "shared" / "core" / "b.py").write_text("def g():\n    from shared.core.a import f\n")
+    monkeypatch.setattr(__import__(__name__), "REPO", fake)
+    assert import_cycles() == [["shared.core.a", "shared.core.b", "shared.core.a"]]
+
+
 def test_the_rule_catches_an_upward_import(tmp_path, monkeypatch):
     """The checker itself: an upward import and a sideways one between services are both reported."""
     fake = tmp_path / "repo"

@@ -7,36 +7,11 @@ their vendor SDK lazily so that the rest of the system installs without it.
 
 from __future__ import annotations
 
-import abc
 import dataclasses
-from dataclasses import dataclass
-from typing import Iterator
 
-import numpy as np
 
 from shared.config import BusConfig
-
-
-@dataclass
-class CameraFrame:
-    """color (H, W, 3) uint8 RGB; depth_m (H, W) float32 metres (0 = none); intrinsics (3, 3);
-    world_to_camera (4, 4); seg (H, W) instance ids or None (ground truth, simulated sources only)."""
-
-    camera_id: str
-    color: np.ndarray
-    depth_m: np.ndarray
-    intrinsics: np.ndarray
-    world_to_camera: np.ndarray
-    seg: np.ndarray | None = None
-
-
-class CameraBackend(abc.ABC):
-    @abc.abstractmethod
-    def frame_sets(self) -> Iterator[list[CameraFrame]]:
-        """Frame sets, one CameraFrame per camera captured together, until the source ends."""
-
-    def close(self) -> None:
-        pass
+from shared.drivers.camera_base import CameraBackend, CameraFrame  # noqa: F401  (the interface, re-exported)
 
 
 class DatasetCamera(CameraBackend):

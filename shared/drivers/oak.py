@@ -28,8 +28,7 @@ import time
 import numpy as np
 
 from shared.drivers.calibration import load_world_to_camera
-from shared.drivers.camera import CameraBackend, CameraFrame
-from shared.drivers.realsense import CameraUnavailable, _check_cameras, import_sdk
+from shared.drivers.camera_base import CameraBackend, CameraFrame, CameraUnavailable, check_cameras, import_sdk
 
 log = logging.getLogger("d3f.camera.oak")
 
@@ -56,7 +55,7 @@ class OakCamera(CameraBackend):
 
     def __init__(self, cameras: list, resolution: str = "1080p", isp_scale=(1, 3), mono_resolution: str = "400p",
                  fps: float = 15.0, timeout_ms: int = 5000, max_skew_ms: float = 0.0):
-        specs = _check_cameras(cameras)
+        specs = check_cameras(cameras)
         for cam in specs:
             if "serial" in cam or "bag" in cam:
                 raise ValueError(f"camera {cam['id']!r}: serial/bag are realsense keys; oak devices use mxid")

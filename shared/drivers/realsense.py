@@ -28,7 +28,6 @@ time, so every recorded frame is read in order; the backend ends when any record
 
 from __future__ import annotations
 
-import importlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,16 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from shared.drivers.calibration import load_world_to_camera
-from shared.drivers.camera import CameraBackend, CameraFrame
+from shared.drivers.camera_base import CameraBackend, CameraFrame, CameraUnavailable, check_cameras, import_sdk
 from shared.drivers.distortion import PinholeRemap, UnsupportedDistortion
 
 log = logging.getLogger("d3f.camera.realsense")
 
 SDK_HINT = "the realsense camera backend needs pyrealsense2: `pip install pyrealsense2`"
-
-
-class CameraUnavailable(RuntimeError):
-    """The camera asked for is not connected, not readable, or stopped sending."""
 
 
 # rs.distortion members by the names shared.drivers.distortion uses (the SDK's own names).
@@ -60,14 +55,6 @@ def distortion_name(rs, model) -> str:
         if member is not None and model == member:
             return name
     return str(model)
-
-
-def import_sdk(name: str, hint: str):
-    """The vendor module `name`, or ImportError carrying `hint` (the package and the pip command)."""
-    try:
-        return importlib.import_module(name)
-    except ImportError as exc:
-        raise ImportError(f"{hint} (import {name} failed: {exc})") from exc
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -89,26 +76,6 @@ class _Stream:
     pinhole: PinholeRemap  # the colour stream's distortion undone (identity when there is none)
 
 
-def _check_cameras(cameras) -> list[dict]:
-    if not isinstance(cameras, (list, tuple)) or not cameras:
-        raise ValueError("cameras must be a non-empty list of {id, serial | bag, calibration}")
-    out, seen = [], set()
-    for i, cam in enumerate(cameras):
-        if not isinstance(cam, dict):
-            raise ValueError(f"cameras[{i}] must be a mapping, got {cam!r}")
-        unknown = set(cam) - {"id", "serial", "mxid", "bag", "calibration"}
-        if unknown:
-            raise ValueError(f"cameras[{i}]: unknown keys {sorted(unknown)}")
-        cid = str(cam.get("id", i))
-        if not cid or cid in seen:
-            raise ValueError(f"cameras[{i}]: id {cid!r} empty or repeated")
-        seen.add(cid)
-        if not cam.get("calibration"):
-            raise ValueError(f"camera {cid!r}: calibration (a world→camera file) is required")
-        out.append({**cam, "id": cid})
-    return out
-
-
 def _check_size(width, height, fps):
     if int(width) <= 0 or int(height) <= 0 or int(fps) <= 0:
         raise ValueError(f"width, height and fps must be positive, got {width}×{height} at {fps}")
@@ -122,7 +89,7 @@ class RealSenseCamera(CameraBackend):
         _check_size(width, height, fps)
         if int(timeout_ms) <= 0:
             raise ValueError(f"timeout_ms must be positive, got {timeout_ms}")
-        specs = _check_cameras(cameras)
+        specs = check_cameras(cameras)
         for cam in specs:
             if "mxid" in cam:
                 raise ValueError(f"camera {cam['id']!r}: mxid is an oak key; realsense cameras use serial or bag")
