@@ -25,9 +25,10 @@ demo: $(STAMP)
 demo-local: $(STAMP)
 	.venv/bin/d3f demo --out $(OUT)
 
-# Two workers, one test file each at a time: most tests wait on service processes or sockets, so two files
-# share the two cores of a small machine well (TEST_WORKERS=0 runs them one after another).
-TEST_WORKERS ?= 2
+# Three workers, one test file each at a time: most tests wait on service processes, sockets or the simulated
+# arm's clock, so three files keep the two cores of a small machine busy (measured here: 313 s against 410 s
+# with two workers). TEST_WORKERS=0 runs them one after another.
+TEST_WORKERS ?= 3
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 

@@ -114,7 +114,7 @@ def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episod
     steps; 0.25–0.26 at the end; five episodes and 500 steps gave 0.35 and 0.24)."""
     from shared.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
 
-    # (The suite's two workers keep both cores busy: a second process here would only add its start-up.)
+    # (The suite's workers keep both cores busy: a second process here would only add its start-up.)
     train_rec = simulate_pushes("push", 3, seed=0, pushes_per_episode=2, progress=False)
     test_rec = simulate_pushes("push", 2, seed=502, pushes_per_episode=2, progress=False)  # in reach
     assert len(train_rec) >= 4 and len(test_rec) >= 2
