@@ -132,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per episode with --services")
     p.add_argument("--out", default="outputs/eval", help="folder for results.json and the bar chart fig5.png")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--record", default="", metavar="DIR",
+                   help="write each in-process episode as a recording into DIR (the bus messages its stages make, "
+                        "with Foxglove's schemas beside them): d3f replay, d3f view or Foxglove open it")
     p.add_argument("--turns", action="store_true",
                    help="instead of episodes: goal correspondence (corr@20, reg@20) with every object of the goal "
                         "turned in place by 0/45/90/180°, over --episodes seeds of the first --task")
@@ -185,7 +188,7 @@ def _evaluate(args) -> int:
     if bad or args.episodes < 1:
         raise ValueError(f"methods must be among {evaluation.METHODS} and --episodes ≥ 1 (got {bad}, {args.episodes})")
     cfg = evaluation.EvalConfig(deployment=args.config, sets=list(args.set), services=args.services,
-                                timeout_s=args.timeout, log_dir=str(Path(args.out) / "logs"))
+                                timeout_s=args.timeout, log_dir=str(Path(args.out) / "logs"), record=args.record)
     cfg.validate()
     if args.turns:
         rows = evaluation.turned_correspondence(range(args.seed, args.seed + args.episodes),
@@ -251,6 +254,9 @@ def _add_recording_commands(sub) -> None:
     p.add_argument("--max-file-s", type=float, default=0.0, help="rotate beyond this duration")
     p.add_argument("--quota-mb", type=float, default=0.0, help="stop recording (with an error) at this total")
     p.add_argument("--no-queryable", action="store_true", help="do not answer storage queries")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also write Foxglove's schemas (images, depth, calibration, transforms, point clouds, joint "
+                        "states, logs) beside the project's channels")
     bus_args(p)
     p = sub.add_parser("replay", help="republish a recording with its timing (or step by step)")
     p.add_argument("file")
@@ -272,8 +278,22 @@ def _add_recording_commands(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--rig", default="default")
     p.add_argument("--rate", type=float, default=None, help="frame sets per second (default: task.json, or 10)")
-    p = sub.add_parser("view", help="a recording in rerun: written to a .rrd file or streamed to a viewer")
+    p = sub.add_parser("export", help="a recording with Foxglove's well-known schemas beside its own channels")
     p.add_argument("file")
+    p.add_argument("--foxglove", action="store_true", required=True,
+                   help="the format to add (Foxglove's protobuf schemas; the only one so far)")
+    p.add_argument("--out", required=True, help="VIEW.mcap: every sample of FILE byte for byte, plus the Foxglove topics")
+    p = sub.add_parser("view", help="a recording in rerun (a .rrd file or a running viewer), or the live bus in "
+                                    "Foxglove (--foxglove)")
+    p.add_argument("file", nargs="?", default=None, help="the recording (not with --foxglove: that one is live)")
+    p.add_argument("--foxglove", action="store_true",
+                   help="serve the live bus to Foxglove over a WebSocket (read-only, the viewer's identity); "
+                        "bus and identity from --config, e.g. deploy/sim.yaml")
+    p.add_argument("--port", type=int, default=8765, help="the Foxglove WebSocket port (with --foxglove)")
+    p.add_argument("--host", default="127.0.0.1", help="the address it listens on (with --foxglove; loopback)")
+    p.add_argument("--config", default="deploy/services/viewer.yaml",
+                   help="the viewer's YAML (rig, bus, identity, the arm's mount) with --foxglove")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="viewer config override")
     p.add_argument("--out", default=None, help="FILE.rrd (default: next to the recording)")
     p.add_argument("--connect-viewer", default=None, metavar="URL",
                    help="stream to a running viewer instead, e.g. rerun+http://127.0.0.1:9876/proxy")
@@ -295,7 +315,7 @@ def _recording_command(args) -> int:
         from shared.recording.stage import RecorderConfig, run_recorder
 
         mb = 1 << 20
-        cfg = RecorderConfig(rig=args.rig, keys=args.keys or ["d3f/{rig}/**"], out=args.out,
+        cfg = RecorderConfig(rig=args.rig, keys=args.keys or ["d3f/{rig}/**"], out=args.out, foxglove=args.foxglove,
                              duration_s=args.duration, queryable=not args.no_queryable, bus=bus_cfg(),
                              writer=WriterConfig(flush_period_s=args.flush, max_file_bytes=int(args.max_file_mb * mb),
                                                  max_file_s=args.max_file_s, max_total_bytes=int(args.quota_mb * mb)))
@@ -346,8 +366,25 @@ def _recording_command(args) -> int:
         print(f"{args.out}: {c['frame_sets']} frame sets ({c['frames']} frames, {c['masks']} masks, "
               f"{c['goal']} goal)")
         return 0
+    if args.command == "export":
+        from shared.recording.foxglove_view import export
+
+        counts = export(args.file, args.out, progress=True)
+        shown = {k: v for k, v in counts.items() if k.startswith("/")}
+        print(f"{args.out}: {counts['project']} samples of {args.file} and {sum(shown.values())} Foxglove messages "
+              f"({', '.join(f'{k} {v}' for k, v in sorted(shown.items()))})"
+              f"{'; undecodable ' + str(counts['undecodable']) if counts.get('undecodable') else ''}")
+        return 0
+    if args.command == "view" and args.foxglove:
+        argv = ["--config", args.config] + [
+            x for kv in ["foxglove=true", f"foxglove_port={args.port}", f"foxglove_host={args.host}", *args.set]
+            for x in ("--set", kv)]
+        return manifests()["viewer"].main()(argv)  # the viewer service, as `d3f service viewer` runs it
     if args.command == "view":
         from shared.viewer import view_recording
+
+        if args.file is None:
+            raise ValueError("d3f view: give a recording, or --foxglove for the live bus")
 
         out = args.out or (None if args.connect_viewer else str(Path(args.file).with_suffix(".rrd")))
         counts = view_recording(args.file, out, args.connect_viewer)
@@ -375,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "service":
             return manifests()[args.name].main()(args.args)
-        if args.command in ("record", "replay", "inspect", "import", "view"):
+        if args.command in ("record", "replay", "inspect", "import", "view", "export"):
             return _recording_command(args)
         if args.command == "up":
             from shared.deployment import up

@@ -42,7 +42,9 @@ class EvalConfig:
     """What is about evaluating; how the loop works is the deployment's. deployment: its file; sets:
     PROCESS.key=value overrides on top of it (as `d3f up --set`); success_iou: an episode succeeds at this
     final IoU; services: run each episode as `d3f up` (every stage a process over Zenoh) instead of in
-    process, within timeout_s; log_dir: where the services' logs go (one folder per episode)."""
+    process, within timeout_s; log_dir: where the services' logs go (one folder per episode); record: a folder
+    where each in-process episode is written as a recording (TASK-STYLE-METHOD-SEED.mcap: what the stages would
+    have put on the bus, under the deployment's keys, with Foxglove's schemas beside it)."""
 
     deployment: str = "deploy/sim.yaml"
     sets: list = field(default_factory=list)
@@ -50,12 +52,15 @@ class EvalConfig:
     services: bool = False
     timeout_s: float = 900.0
     log_dir: str = "outputs/eval/logs"
+    record: str = ""
 
     def validate(self) -> None:
         if not 0 < self.success_iou <= 1:
             raise ValueError(f"success_iou must be in (0, 1], got {self.success_iou}")
         if self.timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.record and self.services:
+            raise ValueError("record: in-process episodes only; record a deployment with its recorder service")
         from shared.deployment import sets_by_process
 
         sets_by_process(list(self.sets))
@@ -228,10 +233,15 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
                                    iou={n: round(mask_iou(goal.seg == ids[n], seg == ids[n]), 3) for n in ep.scored},
                                    score=goal_iou(world, ep, goal.seg, seg))
 
-        io = SimLoopIO(stages, world, goal, observer=observe)
-        iou_start = goal_iou(world, ep, goal.seg, world.render("reference", noise=False).seg)
-        loop = ClosedLoop(stages.planner, io)
-        end = loop.run()
+        tap, recording = _episode_recording(cfg, task, style, method, seed, stages)
+        try:
+            io = SimLoopIO(stages, world, goal, observer=observe, tap=tap)
+            iou_start = goal_iou(world, ep, goal.seg, world.render("reference", noise=False).seg)
+            loop = ClosedLoop(stages.planner, io)
+            end = loop.run()
+        finally:
+            if recording is not None:
+                recording.close()
         iou_final = goal_iou(world, ep, goal.seg, world.render("reference", noise=False).seg)
         result = EpisodeResult(task, seed, style, method, iou_start, iou_final, iou_final >= cfg.success_iou,
                                end.actions_executed, loop=end.state, notes=[f"{end.state}: {end.reason}"])
@@ -261,6 +271,26 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
         return result
     finally:
         world.close()
+
+
+def _episode_recording(cfg: EvalConfig, task, style, method, seed, stages):
+    """(tap, writer) writing an episode's messages into cfg.record (see EvalConfig), or (None, None)."""
+    if not cfg.record:
+        return None, None
+    from pathlib import Path
+
+    from shared.codec import encode
+    from shared.recording.foxglove_view import FoxgloveConverter, McapView
+    from shared.recording.mcapio import RecordingWriter, WriterConfig
+
+    writer = RecordingWriter(Path(cfg.record) / f"{task}-{style}-{method}-{seed}.mcap", WriterConfig(fsync=False))
+    view = McapView(writer, FoxgloveConverter(stages.arm.base_xyz_m, stages.arm.base_rpy_rad))
+
+    def tap(key, msg) -> None:  # in process a message arrives when it is made: log time = its stamp
+        writer.write(key, encode(msg), msg.stamp_ns)
+        view.write(msg, msg.stamp_ns)
+
+    return tap, writer
 
 
 def _trace(io, looks: dict, goal_tf: dict, world, decode_action, pick_place: str) -> list:

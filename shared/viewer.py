@@ -331,7 +331,9 @@ def screenshot(rrd: str | Path, png: str | Path, settle_s: float = 8.0) -> Path:
 @dataclasses.dataclass
 class ViewerConfig:
     """url: a rerun viewer to stream to (e.g. rerun+http://127.0.0.1:9876/proxy); else rrd: a file to write.
-    capacity: samples waiting for the logging thread (older ones are dropped when it falls behind)."""
+    foxglove: serve Foxglove's WebSocket protocol on foxglove_host:foxglove_port instead of rerun (read-only;
+    loopback unless the host is set otherwise). capacity: samples waiting for the logging thread (older ones
+    are dropped when it falls behind)."""
 
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
@@ -340,20 +342,27 @@ class ViewerConfig:
     rrd: str = "recordings/live.rrd"
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
     capacity: int = 64
+    foxglove: bool = False
+    foxglove_host: str = "127.0.0.1"
+    foxglove_port: int = 8765
     arm_base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
     arm_base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
     def validate(self):
-        if not self.url and not self.rrd:
-            raise ValueError("viewer: set url (a running rerun viewer) or rrd (a file to write)")
+        if not self.foxglove and not self.url and not self.rrd:
+            raise ValueError("viewer: set url (a running rerun viewer) or rrd (a file to write), or foxglove: true")
+        if self.foxglove and not 0 <= self.foxglove_port <= 65535:
+            raise ValueError(f"foxglove_port must be a TCP port (0: any free one), got {self.foxglove_port}")
         if self.capacity < 1:
             raise ValueError(f"capacity must be at least 1, got {self.capacity}")
 
 
 class LiveViewer:
-    """Subscribes to `key_expr` on a bus and logs what arrives. A ring of `capacity` samples sits between the
-    session and the logging thread: a viewer that cannot keep up loses old samples, never stalls the bus."""
+    """Subscribes to `key_expr` on a bus and logs what arrives to `logger` (a RerunLogger on `rec` by default;
+    any object with `log(key, message, arrival_ns)`, e.g. the Foxglove LiveView). A ring of `capacity` samples
+    sits between the session and the logging thread: a viewer that cannot keep up loses old samples, never
+    stalls the bus."""
 
     def __init__(self, bus, key_expr: str, rec, capacity: int = 64, logger: RerunLogger | None = None):
         import time
@@ -396,6 +405,7 @@ class LiveViewer:
         self._stop.set()
         self._thread.join(timeout=5)
         self._sub.undeclare()
-        self.rec.flush()
+        if self.rec is not None:
+            self.rec.flush()
 
 

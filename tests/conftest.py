@@ -135,6 +135,25 @@ def seven_scenes_descriptors(seven_scenes, tmp_path_factory):
     return (pairs, *_once_per_run(tmp_path_factory, "seven_scenes_descriptors", evaluate))
 
 
+@pytest.fixture(scope="session")
+def recorded_push_episode(tmp_path_factory):
+    """A short closed-loop episode in process (push, seed 11, the deployment's loop, at most two actions),
+    recorded as the services would have put it on the bus (`d3f eval --record`): (EpisodeResult, the .mcap).
+    Once per run: tests/test_evaluation.py scores it, tests/test_foxglove.py reads its recording."""
+    from shared import evaluation
+
+    folder = tmp_path_factory.getbasetemp().parent / "recorded-episodes"
+
+    def run():
+        res = evaluation.run_episode("push", 11, "same", "d3fields", evaluation.EvalConfig(
+            sets=["planner.max_actions=2"], record=str(folder)))
+        return res, folder / "push-same-d3fields-11.mcap"
+
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return run()
+    return _once_per_run(tmp_path_factory, "recorded_push_episode", run)
+
+
 def _once_per_run(tmp_path_factory, name: str, compute):
     """compute()'s value, computed by one xdist worker of this run and read by the others (pickled beside
     the workers' temporary folders, which belong to this run only)."""

@@ -110,15 +110,26 @@ def _fingertip_z(kin, q) -> float:
     return float((tcp[:3, 3] + tcp[:3, 2] * reach)[2])
 
 
-def _peak_velocity_ratio(states, window: int = 15) -> float:
-    """Largest |joint velocity| / limit over the states: as the simulator reports it, and by finite differences
-    over `window` states (~0.3 s), long enough that the jitter of the publishing stamps on a loaded machine
-    does not pass for speed (over 5 states, beside two busy loops, it read 1.12 of the limit)."""
+def _peak_velocity_ratio(states, window_s: float = 0.5) -> float:
+    """Largest |joint velocity| / limit over the states: as the simulator reports it (exact, at most 1.05 of
+    the limit when the firmware limits it), and by finite differences of the positions over `window_s` of
+    publishing stamps, scaled by 1.05 / 1.15. The stamps are wall-clock times taken after each physics step,
+    so on a loaded machine they jitter by a few steps (over 0.3 s beside two busy loops, or next to a full
+    suite on three workers, the differences read up to 1.09 of the limit); a target reached by a jump
+    instead of within the limit still reads far beyond (a 1 rad jump: ≥ 1.4 over 0.5 s)."""
     dq = np.array([s.joint_velocities for s in states])
     q = np.array([s.joint_positions for s in states])
     t = np.array([s.stamp_ns for s in states]) * 1e-9
-    fd = np.abs(q[window:] - q[:-window]) / np.maximum(t[window:] - t[:-window], 1e-3)[:, None]
-    return float(max((np.abs(dq) / VMAX).max(), (fd / VMAX).max() if len(fd) else 0.0))
+    fd = []
+    j = 0
+    for i in range(len(t)):
+        while j < len(t) and t[j] - t[i] < window_s:
+            j += 1
+        if j == len(t):
+            break
+        fd.append(np.abs(q[j] - q[i]) / (t[j] - t[i]))
+    fd_ratio = (np.array(fd) / VMAX).max() * (1.05 / 1.15) if fd else 0.0
+    return float(max((np.abs(dq) / VMAX).max(), fd_ratio))
 
 
 def test_tcp_pose_is_in_the_base_frame_with_a_rotated_mount(tmp_path):

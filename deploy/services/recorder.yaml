@@ -5,6 +5,9 @@ out: recordings/session.mcap
 duration_s: 0            # 0: until stopped
 queryable: true
 max_queue_mb: 512        # samples waiting for the disk beyond this are dropped and reported
+foxglove: false          # true: Foxglove's schemas beside the project's channels (the file opens in Foxglove as is)
+arm_base_xyz_m: [-0.55, 0.0, 0.0]   # where the arm base stands in the world (for the arm's links in that view)
+arm_base_rpy_rad: [0.0, 0.0, 0.0]
 writer:
   flush_period_s: 1.0    # a crash loses at most this much
   chunk_bytes: 8388608

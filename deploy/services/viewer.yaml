@@ -7,6 +7,9 @@ url: ""
 rrd: recordings/live.rrd
 cameras: ["0", "1", "2", "3"]
 capacity: 64             # samples waiting to be shown; older ones are dropped when the viewer falls behind
+foxglove: false          # true: serve Foxglove's WebSocket protocol instead of rerun (d3f view --foxglove)
+foxglove_host: 127.0.0.1 # loopback: the server is read-only but has no access control of its own
+foxglove_port: 8765
 arm_base_xyz_m: [-0.55, 0.0, 0.0]   # where the arm base stands in the world (as in deploy/services/arm.yaml)
 arm_base_rpy_rad: [0.0, 0.0, 0.0]
 bus:

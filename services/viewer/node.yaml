@@ -1,5 +1,6 @@
 # The viewer: everything on its keys (default d3f/{rig}/**, `keys`) streamed to rerun (a running viewer, or an
-# .rrd file). It shows what is there, whatever its type; malformed samples go to its errors key.
+# .rrd file), or with `foxglove: true` served to Foxglove over its WebSocket protocol (read-only, loopback by
+# default). It shows what is there, whatever its type; malformed samples go to its errors key.
 name: viewer
 entry: services.viewer.service:main
 config: shared.viewer:ViewerConfig

@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from shared import keys
 from shared.messages import ArmCommand, ArmState, ErrorReport, Goal, LoopStatus, Plan, RgbdFrame, Track
 
 log = logging.getLogger("d3f.sim_loop")
@@ -49,9 +50,12 @@ class SimLoopIO:
     state, `goal` its GoalImage; `observer(stamp_ns, rendered)`, if given, sees every frame set as rendered
     (the simulator's views, ground truth included) before any stage does. After the loop: `plans`, `statuses`,
     `errors` (ErrorReport), `tracks` (every Track handed to the loop), `planned` ((Plan, the Track it was
-    planned from) pairs) and `actions` (per executed motion command: its label and the world time)."""
+    planned from) pairs) and `actions` (per executed motion command: its label and the world time).
+    `tap(key, message)`, if given, hears every message the loop's stages would put on the bus, under the
+    key the services use (frames, masks, keypoints, tracks, the goal, plans, loop status, errors, and the
+    arm's state at every frame set): an in-process episode recorded like a deployment's."""
 
-    def __init__(self, cfgs: StageConfigs, world, goal, observer=None):
+    def __init__(self, cfgs: StageConfigs, world, goal, observer=None, tap=None):
         from shared.drivers.arm import SimWorldArm
         from shared.pipeline.extraction import Extractor
         from shared.pipeline.fusion import FrameSetFuser, assembly_parts
@@ -62,7 +66,7 @@ class SimLoopIO:
         from shared.robot.safety import SafetyLimits
         from shared.sim.episode import goal_message
 
-        self.cfgs, self.world, self.observer = cfgs, world, observer
+        self.cfgs, self.world, self.observer, self.tap = cfgs, world, observer, tap
         self.rig = cfgs.planner.rig
         self._t0_ns, self._sim_t0 = time.time_ns(), float(world.data.time)
         self.mount = ArmMount(cfgs.arm.base_xyz_m, cfgs.arm.base_rpy_rad)
@@ -77,6 +81,7 @@ class SimLoopIO:
         self.tracker = TrackerStage(cfgs.tracker)
         self.names = {o.instance: o.category for o in world.objects}
         self._goal = goal_message(self.rig, world, goal, self.now_ns())
+        self._emit(keys.goal(self.rig), self._goal)
         self.period_s = 1.0 / cfgs.sim.camera_rate_hz if cfgs.sim.camera_rate_hz > 0 else 1.0
         self.executed = 0
         self._frame_seq = self._keypoint_seq = self._state_seq = 0
@@ -103,9 +108,14 @@ class SimLoopIO:
             self.world.step(wait)
 
     # -- the arm (as the arm service handles a command) ------------------------------------------------------
+    def _emit(self, key: str, msg) -> None:
+        if self.tap is not None:
+            self.tap(key, msg)
+
     def _error(self, key: str, message: str) -> None:
         self.errors.append(ErrorReport(rig=self.rig, seq=len(self.errors) + 1, stamp_ns=self.now_ns(), key=key,
                                        message=message[:4000]))
+        self._emit(keys.errors(self.rig, "planner" if key == "tracks" else "arm"), self.errors[-1])
 
     def send(self, cmd: ArmCommand) -> None:
         from shared.robot.safety import SafetyError
@@ -138,12 +148,14 @@ class SimLoopIO:
         ctl = self.ctl
         self._state_seq += 1
         mode = "fault" if not ctl.trusted else "estop" if ctl.estop.engaged else "ready"
-        return ArmState(rig=self.rig, seq=self._state_seq, stamp_ns=self.now_ns(), arm_id=self.cfgs.arm.arm_id,
+        state = ArmState(rig=self.rig, seq=self._state_seq, stamp_ns=self.now_ns(), arm_id=self.cfgs.arm.arm_id,
                         mode=mode, estop=ctl.estop.engaged, trusted=ctl.trusted,
                         gripper_opening_m=float(np.clip(s.gripper_opening_m, 0, gen3.GRIPPER_STROKE_M)),
                         commands_executed=self.executed, joint_positions=np.asarray(s.q_rad, np.float64),
                         joint_velocities=np.asarray(s.dq_rad_s, np.float64),
                         tcp_pose=self.kin.fk_base(np.asarray(s.q_rad, float)))
+        self._emit(keys.arm_state(self.rig, self.cfgs.arm.arm_id), state)
+        return state
 
     def arm_errors_since(self, stamp_ns: int) -> list[ErrorReport]:
         return [e for e in self.errors if e.key == "arm/command" and e.stamp_ns >= stamp_ns]
@@ -172,6 +184,11 @@ class SimLoopIO:
                 entry[(cam, "masks")] = masks
             if self.extractor is not None:
                 entry[(cam, "features")] = self.extractor(frame)[0]
+        if self.tap is not None:
+            for (cam, part), msg in entry.items():
+                if part != "features":  # dense descriptors: the services' recordings hold them, a view does not
+                    self._emit(getattr(keys, part)(self.rig, cam), msg)
+            self.arm_state()
         return stamp, entry
 
     def _fuse(self, stamp: int, entry: dict) -> None:
@@ -186,7 +203,9 @@ class SimLoopIO:
             return
         self._keypoint_seq += 1
         self.keypoint_sets += 1
-        self.tracker.offer_keypoints(keypoint_message(self.rig, self._keypoint_seq, stamp, fused))
+        kp = keypoint_message(self.rig, self._keypoint_seq, stamp, fused)
+        self._emit(keys.keypoints(self.rig), kp)
+        self.tracker.offer_keypoints(kp)
 
     def track_after(self, stamp_ns: int, timeout_s: float) -> Track | None:
         """The first Track of a frame set captured at or after stamp_ns (ns), trying frame sets a camera period
@@ -203,6 +222,7 @@ class SimLoopIO:
                 out = None
             if out is not None and out.track is not None:
                 self.tracks.append(out.track)
+                self._emit(keys.tracks(self.rig), out.track)
                 return out.track
             if out is not None and out.note:
                 log.info("tracker: %s", out.note)
@@ -222,11 +242,13 @@ class SimLoopIO:
 
     def publish_plan(self, plan: Plan) -> None:
         self.plans.append(plan)
+        self._emit(keys.plan(self.rig), plan)
         if self.tracks:
             self.planned.append((plan, self.tracks[-1]))
 
     def publish_status(self, status: LoopStatus) -> None:
         self.statuses.append(status)
+        self._emit(keys.loop_status(self.rig), status)
 
     def report_error(self, message: str) -> None:
         self._error("tracks", message)

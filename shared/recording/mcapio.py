@@ -217,6 +217,7 @@ class RecordingWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._channel_info: dict[int, tuple[str, str]] = {}
+        self._view_channels: dict[str, int] = {}
         self._file_start_ns: int | None = None
         self._file_base = self.flushed_bytes
         self._sync()
@@ -294,6 +295,27 @@ class RecordingWriter:
                 self._fail(exc)
         return sample
 
+    def write_view(self, topic: str, schema: tuple[str, str, bytes], data: bytes, log_time_ns: int) -> None:
+        """Append one message of another tool's schema (`schema` = (name, encoding, data), e.g. Foxglove's
+        protobuf ones) on `topic`, with `log_time` = `publish_time` = `log_time_ns`. Such channels carry the
+        schema's own message encoding; the project's readers, replay and queries pass over them."""
+        name, encoding, schema_data = schema
+        with self._lock:
+            if self.error:
+                raise RecordingError(self.error)
+            try:
+                ch = self._view_channels.get(topic)
+                if ch is None:
+                    sid = self._schemas.get(name)
+                    if sid is None:
+                        sid = self._schemas[name] = self._writer.register_schema(name, encoding, schema_data)
+                    ch = self._view_channels[topic] = self._writer.register_channel(topic, encoding, sid)
+                self._writer.add_message(ch, int(log_time_ns), data, int(log_time_ns), 0)
+                self._pending_bytes += len(data)
+                self.bytes_written += len(data)
+            except OSError as exc:
+                self._fail(exc)
+
     def _maybe_rotate(self, log_time_ns: int, nbytes: int) -> None:
         cfg = self.cfg
         size = self.flushed_bytes - self._file_base + self._pending_bytes
@@ -365,7 +387,7 @@ def read_chunk(ref: ChunkRef) -> list[RecordedSample]:
         chunk = Chunk.read(ReadDataStream(f))
     out = []
     for rec in breakup_chunk(chunk):
-        if isinstance(rec, Message):
+        if isinstance(rec, Message) and rec.channel_id in ref.channels:  # not another tool's view channel
             key, type_name = ref.channels[rec.channel_id]
             out.append(RecordedSample(key, type_name, rec.log_time, rec.publish_time, rec.sequence, rec.data))
     return out
@@ -377,6 +399,11 @@ class FileInfo:
     complete: bool  # has a summary (closed cleanly)
     messages: int = 0
     error: str = ""  # why reading stopped early, for unfinished files
+
+
+def is_project_channel(channel: Channel) -> bool:
+    """A channel of bus samples (not one of the views written beside them by `RecordingWriter.write_view`)."""
+    return channel.message_encoding == MESSAGE_ENCODING
 
 
 def _sample(schema: Schema | None, channel: Channel, msg: Message) -> RecordedSample:
@@ -405,6 +432,8 @@ def read_file(path: str | Path, start_ns: int | None = None, end_ns: int | None 
         info.complete = True
         with open(path, "rb") as f:
             for schema, channel, msg in make_reader(f).iter_messages(start_time=start_ns, end_time=end_before):
+                if not is_project_channel(channel):
+                    continue
                 info.messages += 1
                 yield _sample(schema, channel, msg)
         return
@@ -432,6 +461,8 @@ def read_file(path: str | Path, start_ns: int | None = None, end_ns: int | None 
                 if (start_ns is not None and rec.log_time < start_ns) or (end_ns is not None and rec.log_time > end_ns):
                     continue
                 ch = channels[rec.channel_id]
+                if not is_project_channel(ch):
+                    continue
                 info.messages += 1
                 yield _sample(schemas.get(ch.schema_id), ch, rec)
 

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from shared.codec import decode
+from shared.messages import MessageError
 from shared.recording.mcapio import RecordedSample, RecordingError, RecordingWriter, read_chunk
 from shared.recording.timerange import TimeRange, TimeRangeError, parse_time_range
 
@@ -103,6 +105,7 @@ class RecorderStats:
     replies: int = 0
     failed: str = ""  # why recording stopped early, if it did
     max_queued_bytes: int = 0  # the most that ever waited for the writer
+    view_errors: int = 0  # samples recorded without their Foxglove view (it could not be made)
 
 
 class Recorder:
@@ -113,10 +116,12 @@ class Recorder:
     """
 
     def __init__(self, session: zenoh.Session, key_exprs: list[str], writer: RecordingWriter,
-                 queryable: bool = True, max_queue_bytes: int = 512 << 20, on_error=None):
+                 queryable: bool = True, max_queue_bytes: int = 512 << 20, on_error=None, view=None):
         if not key_exprs:
             raise ValueError("the recorder needs at least one key expression to record")
         self.session, self.writer = session, writer
+        # `view` (a shared.recording.foxglove_view.McapView) adds each sample's Foxglove topics to the file.
+        self.view = view
         self.store = SampleStore(writer)
         self.stats = RecorderStats()
         self.on_error = on_error or (lambda text: log.error("%s", text))
@@ -173,6 +178,8 @@ class Recorder:
                 try:
                     self.store.note(self.writer.write(key, payload, t))
                     self.stats.written += 1
+                    if self.view is not None:
+                        self._write_view(key, payload, t)
                 except RecordingError as exc:
                     self.on_error(str(exc))
             if self.writer.due():
@@ -184,6 +191,21 @@ class Recorder:
                 with self._lock:
                     if not self._queue:
                         return
+
+    def _write_view(self, key: str, payload: bytes, t: int) -> None:
+        """The sample's Foxglove topics; one that cannot be shown is still recorded as it came."""
+        try:
+            msg = decode(payload)
+        except MessageError:
+            return  # recorded byte for byte above; a malformed payload has nothing to show
+        try:
+            self.view.write(msg, t)
+        except RecordingError:
+            raise
+        except Exception as exc:  # one odd message must not end the recording
+            self.stats.view_errors += 1
+            if self.stats.view_errors == 1:
+                log.warning("%s: no Foxglove view of this sample: %s: %s", key, type(exc).__name__, exc)
 
     def _query_loop(self) -> None:
         while not self._stop.is_set():

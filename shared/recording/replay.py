@@ -18,7 +18,8 @@ from typing import Callable, Iterable, Iterator
 import zenoh
 
 from shared import keys
-from shared.recording.mcapio import FileInfo, RecordedSample, read_recording, recording_files, retarget
+from shared.recording.mcapio import (FileInfo, RecordedSample, is_project_channel, read_recording, recording_files,
+                                     retarget)
 from shared.recording.recorder import KeyMatcher
 from shared.recording.timerange import format_instant
 
@@ -61,6 +62,8 @@ def count(path: str | Path, key_exprs: list[str] | None = None) -> int | None:
         if summary is None or summary.statistics is None:
             return None
         for ch_id, n in summary.statistics.channel_message_counts.items():
+            if not is_project_channel(summary.channels[ch_id]):
+                continue
             topic = summary.channels[ch_id].topic
             if not matchers or any(m(topic) for m in matchers):
                 total += n
@@ -71,13 +74,13 @@ def recorded_keys(path: str | Path) -> set[str]:
     """Every key of a recording: from the summaries of closed files, by reading through unfinished ones."""
     from mcap.reader import make_reader
 
-    from shared.recording.mcapio import is_complete, read_file
+    from shared.recording.mcapio import is_complete, is_project_channel, read_file
 
     out: set[str] = set()
     for p in recording_files(path):
         if is_complete(p):
             with open(p, "rb") as f:
-                out |= {c.topic for c in make_reader(f).get_summary().channels.values()}
+                out |= {c.topic for c in make_reader(f).get_summary().channels.values() if is_project_channel(c)}
         else:
             out |= {s.key for s in read_file(p)}
     return out

@@ -13,6 +13,7 @@ from shared.config import BusConfig
 from shared.node import Node
 from shared.recording.mcapio import RecordingWriter, WriterConfig
 from shared.recording.recorder import Recorder, RecorderStats
+from shared.robot import description as gen3
 
 log = logging.getLogger("d3f.recorder")
 
@@ -29,6 +30,11 @@ class RecorderConfig:
     duration_s: float = 0.0
     queryable: bool = True
     max_queue_mb: float = 512.0
+    # Also write Foxglove's well-known schemas (shared.recording.foxglove_view) beside the project's channels,
+    # so Foxglove shows the file as it is; the arm's links are drawn on the mount below.
+    foxglove: bool = False
+    arm_base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
+    arm_base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     writer: WriterConfig = dataclasses.field(default_factory=WriterConfig)
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
@@ -56,9 +62,14 @@ def run_recorder(cfg: RecorderConfig, stop: threading.Event, bus: Bus | None = N
         node.bus.report_error(where, text)
 
     writer = RecordingWriter(cfg.out, cfg.writer)
+    view = None
+    if cfg.foxglove:
+        from shared.recording.foxglove_view import FoxgloveConverter, McapView
+
+        view = McapView(writer, FoxgloveConverter(cfg.arm_base_xyz_m, cfg.arm_base_rpy_rad))
     rec = Recorder(node.bus.session, cfg.key_exprs(), writer, queryable=cfg.queryable,
-                   max_queue_bytes=int(cfg.max_queue_mb * (1 << 20)), on_error=on_error)
-    log.info("recording %s to %s", cfg.key_exprs(), cfg.out)
+                   max_queue_bytes=int(cfg.max_queue_mb * (1 << 20)), on_error=on_error, view=view)
+    log.info("recording %s to %s%s", cfg.key_exprs(), cfg.out, " with Foxglove's schemas" if view else "")
     node.ready()
     if ready is not None:
         ready.set()
