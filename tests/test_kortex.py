@@ -76,6 +76,10 @@ class Rig:
 
         kw.setdefault("limits", SafetyLimits())
         kw.setdefault("clock", gen3.clock)
+        # The speeds mode's deadman is the subject of its own test (0.1 s there); elsewhere the longest one
+        # allowed, so that a control thread starved by a loaded machine (beside two busy loops it missed
+        # 100 ms) does not end a motion before what the test is about.
+        kw.setdefault("deadman_s", 0.5)
         b = KortexArm(ip=gen3.ip, **kw)
         self.backends.append(b)
         return b
