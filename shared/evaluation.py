@@ -32,8 +32,13 @@ import numpy as np
 
 log = logging.getLogger("d3f.eval")
 
-METHODS = ("d3fields", "2d")
-PLANNER_MODE = {"rearrange": "pick_place", "push": "push"}  # the task → the planner's mode
+# d3fields: fused descriptors (and on debris the learned GNN dynamics); 2d: single-view descriptors; rigid:
+# d3fields with the rigid push model (debris: what the learned dynamics are compared with).
+METHODS = ("d3fields", "2d", "rigid")
+PLANNER_MODE = {"rearrange": "pick_place", "push": "push", "debris": "push"}  # the task → the planner's mode
+# Per task, the planner settings of its goal kind (before the evaluation's own sets, which may change them):
+# debris is granular, its goal a region to push every piece into, with more pushes than one object needs.
+TASK_PLANNER_SETS = {"debris": ["objective=region", "max_actions=12"]}
 STAGES = ("sim", "extractor", "fusion", "tracker", "planner", "arm")  # the services an episode runs
 
 
@@ -53,6 +58,7 @@ class EvalConfig:
     timeout_s: float = 900.0
     log_dir: str = "outputs/eval/logs"
     record: str = ""
+    dynamics_dir: str = "outputs/dynamics"  # learned push dynamics per task: DIR/TASK/dynamics.pt, trained if absent
 
     def validate(self) -> None:
         if not 0 < self.success_iou <= 1:
@@ -83,6 +89,9 @@ class EpisodeResult:
     seconds: float = 0.0
     goal_camera_px: dict = field(default_factory=dict)  # reprojection error of the goal camera: given, used
     loop: str = ""  # how the loop ended: done, refused, limit, failed
+    # debris: the fraction of pieces inside the goal pile's region at the start and the end (in process)
+    inside_start: float | None = None
+    inside_final: float | None = None
     mode: str = "in-process"  # or services
 
 
@@ -102,9 +111,30 @@ def episode_sets(cfg: EvalConfig, task: str, seed: int, style: str, method: str)
         if not procs:
             raise ValueError(f"{cfg.deployment}: no {service} process; an episode needs one")
         name[service] = procs[0]
-    return list(cfg.sets) + [f"{name['sim']}.task={task}", f"{name['sim']}.seed={seed}",
-                             f"{name['sim']}.goal_style={style}", f"{name['planner']}.mode={PLANNER_MODE[task]}",
-                             f"{name['fusion']}.descriptors={'single_view' if method == '2d' else 'fused'}"]
+    planner = name["planner"]
+    task_sets = [f"{planner}.{kv}" for kv in TASK_PLANNER_SETS.get(task, [])]
+    dynamics = []
+    if task == "debris" and method == "d3fields":
+        dynamics = [f"{planner}.dynamics=learned", f"{planner}.dynamics_checkpoint={ensure_dynamics(cfg, task)}"]
+    return task_sets + list(cfg.sets) + dynamics + [
+        f"{name['sim']}.task={task}", f"{name['sim']}.seed={seed}", f"{name['sim']}.goal_style={style}",
+        f"{planner}.mode={PLANNER_MODE[task]}", f"{name['fusion']}.descriptors={'single_view' if method == '2d' else 'fused'}"]
+
+
+def ensure_dynamics(cfg: EvalConfig, task: str) -> str:
+    """The learned push dynamics of `task` (cfg.dynamics_dir/TASK/dynamics.pt), trained first when absent
+    (`d3f train-dynamics`'s recipe and defaults, with its progress bars); returns the checkpoint's path."""
+    from pathlib import Path
+
+    path = Path(cfg.dynamics_dir) / task / "dynamics.pt"
+    if not path.is_file():
+        from shared.training import train_dynamics
+
+        log.info("no learned %s dynamics at %s: training them (simulated pushes, then the GNN)", task, path)
+        m = train_dynamics(task, path.parent)
+        log.info("%s dynamics: held-out mean error %.1f mm (keypoints left still: %.1f mm)", task,
+                 1e3 * m["gnn_mean_error_m"], 1e3 * m["constant_mean_error_m"])
+    return str(path.resolve())
 
 
 def stage_configs(deployment: str, sets: list[str]):
@@ -210,7 +240,8 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
     from shared.pipeline.planner import ClosedLoop
     from shared.pipeline.sim_loop import SimLoopIO
     from shared.sim.episode import build_episode_worlds
-    from shared.sim.tasks import correspondence_accuracy, goal_iou, mask_iou, pose_to_tf, true_goal_pixels
+    from shared.sim.tasks import (correspondence_accuracy, goal_iou, mask_iou, pieces_inside, pose_to_tf,
+                                  true_goal_pixels)
     from shared.sim.world import SimConfig
 
     t0 = time.monotonic()
@@ -237,6 +268,7 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
         try:
             io = SimLoopIO(stages, world, goal, observer=observe, tap=tap)
             iou_start = goal_iou(world, ep, goal.seg, world.render("reference", noise=False).seg)
+            inside_start = pieces_inside(world, ep) if task == "debris" else None
             loop = ClosedLoop(stages.planner, io)
             end = loop.run()
         finally:
@@ -253,7 +285,9 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
                                                 goal.intrinsics, goal.world_to_camera), 2),
                 "used": round(_camera_error_px(model.intrinsics, model.world_to_camera, goal.intrinsics,
                                                goal.world_to_camera), 2)}
-        if io.tracks and model is not None:
+        if task == "debris":
+            result.inside_start, result.inside_final = inside_start, pieces_inside(world, ep)
+        if io.tracks and model is not None and model.objective == "keypoints":
             first = io.tracks[0]
             names = _instance_objects(first, looks[first.stamp_ns]["views"], world)
             sel = np.array([names.get(int(k)) in ep.scored for k in first.instance])
@@ -353,20 +387,23 @@ def summarise(results: list[EpisodeResult]) -> list[dict]:
                          iou_final=float(np.mean([r.iou_final for r in rs])),
                          success=float(np.mean([r.success for r in rs])), correspondence=mean_acc("correspondence"),
                          registered=mean_acc("registered"), actions=float(np.mean([r.actions for r in rs])),
-                         seconds=float(np.mean([r.seconds for r in rs]))))
+                         seconds=float(np.mean([r.seconds for r in rs])),
+                         inside_final=float(np.mean([r.inside_final for r in rs])) if all(
+                             r.inside_final is not None for r in rs) else None))
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     head = f"{'task':<12}{'style':<16}{'method':<10}{'n':>3}{'IoU start':>11}{'IoU final':>11}{'success':>9}" \
-           f"{'corr@10':>9}{'corr@20':>9}{'corr@50':>9}{'reg@20':>8}{'actions':>9}{'s/ep':>7}"
+           f"{'corr@10':>9}{'corr@20':>9}{'corr@50':>9}{'reg@20':>8}{'actions':>9}{'s/ep':>7}{'in goal':>9}"
     lines = [head, "-" * len(head)]
     for r in rows:
         c, g = r["correspondence"], r.get("registered", {})
         lines.append(f"{r['task']:<12}{r['style']:<16}{r['method']:<10}{r['episodes']:>3}{r['iou_start']:>11.2f}"
                      f"{r['iou_final']:>11.2f}{r['success']:>9.2f}{c.get(10, math.nan):>9.2f}"
                      f"{c.get(20, math.nan):>9.2f}{c.get(50, math.nan):>9.2f}{g.get(20, math.nan):>8.2f}"
-                     f"{r.get('actions', math.nan):>9.1f}{r.get('seconds', math.nan):>7.0f}")
+                     f"{r.get('actions', math.nan):>9.1f}{r.get('seconds', math.nan):>7.0f}"
+                     f"{r['inside_final'] if r.get('inside_final') is not None else math.nan:>9.2f}")
     return "\n".join(lines)
 
 
@@ -377,7 +414,7 @@ def bar_chart(rows: list[dict], path) -> None:
     from shared.files import write_image
 
     groups = sorted({(r["task"], r["style"]) for r in rows})
-    colours = {"d3fields": (200, 110, 40), "2d": (80, 170, 240)}
+    colours = {"d3fields": (200, 110, 40), "2d": (80, 170, 240), "rigid": (120, 120, 120)}
     panel_w, h = max(320, 120 * len(groups)), 360
     img = np.full((h, 2 * panel_w + 40, 3), 255, np.uint8)
     for p, (metric, title) in enumerate((("iou_final", "final mask IoU"), ("corr20", "correspondence @ 20 px"))):

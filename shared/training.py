@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from shared.core.gnn import load_checkpoint, save_checkpoint  # noqa: F401 (the checkpoints' home is the model's)
+
 log = logging.getLogger(__name__)
 
 
@@ -260,23 +262,6 @@ def loss_curve_png(losses: np.ndarray, path, title: str = "one-step loss") -> Pa
     cv2.putText(img, f"step {len(losses)}", (w - pad - 70, h - pad + 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                 (0, 0, 0), 1, cv2.LINE_AA)
     return write_image(path, img)
-
-
-def save_checkpoint(model, path, meta: dict | None = None) -> Path:
-    """Weights and config in one file, written atomically."""
-    from shared.files import save_torch
-
-    return save_torch(path, {"state_dict": model.state_dict(), "config": model.config_dict(), "meta": meta or {}})
-
-
-def load_checkpoint(path):
-    """(ParticleGnn in eval mode, meta) from `save_checkpoint`'s file."""
-    from shared.core.gnn import GnnConfig, ParticleGnn
-
-    ck = torch.load(path, map_location="cpu", weights_only=True)
-    model = ParticleGnn(GnnConfig(**ck["config"]))
-    model.load_state_dict(ck["state_dict"])
-    return model.eval(), ck.get("meta", {})
 
 
 def train_dynamics(task: str, out_dir, episodes: int = 20, held_out: int = 4, steps: int = 2000, seed: int = 0,

@@ -68,14 +68,68 @@ def test_bad_configurations_are_refused():
         evaluation.EvalConfig(success_iou=0.0).validate()
     with pytest.raises(ValueError, match="expected PROCESS.key=value"):
         evaluation.EvalConfig(sets=["max_actions=3"]).validate()
-    with pytest.raises(ValueError, match=r"^method must be one of \('d3fields', '2d'\), got '3d'$"):
+    with pytest.raises(ValueError, match=r"^method must be one of \('d3fields', '2d', 'rigid'\), got '3d'$"):
         evaluation.run_episode("push", 0, method="3d")
-    with pytest.raises(ValueError, match=r"task 'debris': the closed loop runs \['push', 'rearrange'\]"):
-        evaluation.run_episode("debris", 0)
+    with pytest.raises(ValueError, match=r"task 'mug-upright': the closed loop runs \['debris', 'push', 'rearrange'\]"):
+        evaluation.run_episode("mug-upright", 0)
+    with pytest.raises(ValueError, match="record: in-process episodes only"):
+        evaluation.EvalConfig(record="x", services=True).validate()
     with pytest.raises(ValueError, match=r"sets name processes \['nosuch'\]"):
         evaluation.stage_configs("deploy/sim.yaml", ["nosuch.seed=1"])
     assert main(["eval", "--task", "push", "--episodes", "0"]) == 2
     assert main(["eval", "--task", "push", "--episodes", "1", "--set", "planner.max_actions=-1"]) == 2
+
+
+def test_debris_episodes_push_into_a_region_with_the_learned_dynamics_or_the_rigid_model(tmp_path):
+    """The debris task's episode: the planner pushes every piece into the goal pile's region; with d3fields the
+    MPC rolls out the learned GNN (trained when absent, here a checkpoint already there), with `rigid` the rigid
+    push model on the same seed."""
+    import torch
+
+    from shared.core.gnn import GnnConfig, ParticleGnn, save_checkpoint
+    from shared.pipeline.planner import PlannerServiceConfig, push_model
+
+    torch.manual_seed(0)
+    (tmp_path / "debris").mkdir()
+    ck = save_checkpoint(ParticleGnn(GnnConfig(hidden=8, layers=1)), tmp_path / "debris" / "dynamics.pt",
+                         {"task": "debris"})
+    cfg = evaluation.EvalConfig(dynamics_dir=str(tmp_path), sets=["planner.max_actions=4"])
+    learned = evaluation.stage_configs(cfg.deployment, evaluation.episode_sets(cfg, "debris", 3, "same", "d3fields"))
+    rigid = evaluation.stage_configs(cfg.deployment, evaluation.episode_sets(cfg, "debris", 3, "same", "rigid"))
+    for stages in (learned, rigid):
+        p = stages.planner
+        assert (p.mode, p.objective, p.max_actions) == ("push", "region", 4)  # the evaluation's sets win
+        assert stages.sim.task == "debris" and stages.sim.seed == 3
+    assert learned.planner.dynamics == "learned" and learned.planner.dynamics_checkpoint == str(ck.resolve())
+    assert rigid.planner.dynamics == "rigid" and push_model(rigid.planner) is None
+    from shared.core.gnn import LearnedPush
+
+    assert isinstance(push_model(learned.planner), LearnedPush)
+    with pytest.raises(FileNotFoundError, match="d3f train-dynamics --task debris"):
+        push_model(PlannerServiceConfig(mode="push", dynamics="learned", dynamics_checkpoint=str(tmp_path / "no.pt")))
+    with pytest.raises(ValueError, match="needs dynamics_checkpoint"):
+        PlannerServiceConfig(mode="push", dynamics="learned").validate()
+    with pytest.raises(ValueError, match="reached by pushing: set mode: push"):
+        PlannerServiceConfig(objective="region").validate()
+
+
+def test_pieces_inside_the_goal_pile_are_counted_in_the_world():
+    from shared.sim.episode import build_episode_worlds
+    from shared.sim.tasks import apply_state, pieces_inside
+    from shared.sim.world import SimConfig
+
+    ep, world, _ = build_episode_worlds("debris", 2, "same", SimConfig(seed=2))
+    try:
+        start = pieces_inside(world, ep)
+        apply_state(world, ep.goal, settle_s=0.0)
+        assert start < 0.5 and pieces_inside(world, ep) == 1.0
+        name = ep.scored[0]
+        far = dict(ep.goal)
+        far[name] = (np.array([ep.goal[name][0][0] + 0.3, ep.goal[name][0][1], 0.001]), ep.goal[name][1])
+        apply_state(world, far, settle_s=0.0)
+        assert pieces_inside(world, ep) == pytest.approx(1 - 1 / len(ep.scored))
+    finally:
+        world.close()
 
 
 def test_an_episode_runs_the_deployments_configs_with_its_own_overrides():

@@ -535,3 +535,67 @@ def test_an_instance_in_the_way_is_moved_aside(arm):
     gap = np.linalg.norm(b_after[:, None, :2] - goal_a[None, :, :2], axis=-1).min()
     assert gap > planner.cfg.place_clearance_m
     assert_safe(kin, monitor, res, planner)
+
+
+# -- granular material: the goal as a region ---------------------------------------------------------------------
+def region_of(points_world, radius_px=6):
+    """The goal image's mask of pieces standing at points_world (N, 3): a disc of radius_px around each."""
+    import cv2
+
+    mask = np.zeros((480, 640), np.uint8)
+    uv, _ = project(points_world, K_REF, T_REF)
+    for u, v in np.rint(uv).astype(int):
+        cv2.circle(mask, (int(u), int(v)), radius_px, 1, -1)
+    return mask.astype(bool)
+
+
+def test_region_cost_is_zero_inside_the_pile_and_grows_with_the_distance_to_it():
+    from shared.core.objective import RegionCost
+
+    # A pile of pieces 12 mm apart (gaps between their masks), around (0.05, 0.0).
+    ring = np.array([[0.05 + 0.012 * i, 0.012 * j, 0.005] for i in range(-2, 3) for j in range(-2, 3)])
+    cost = RegionCost(region_of(ring), K_REF, T_REF, np.ones(3))
+    inside = np.array([[0.05, 0.0, 0.005], [0.056, 0.006, 0.005], [0.044, -0.006, 0.005]])  # also in the gaps
+    assert np.allclose(cost.residuals(inside), 0.0) and cost(inside) == 0.0
+    near, far = [[0.05, 0.06, 0.005]], [[0.05, 0.12, 0.005]]
+    pts = np.array([inside[0], near[0], far[0]])
+    r = np.sqrt(cost.residuals(pts))
+    assert 0 < r[1] < r[2]
+    uv, _ = project(np.array([near[0], ring[-1]]), K_REF, T_REF)
+    assert r[1] < np.linalg.norm(uv[0] - uv[1])  # to the region, not to a point of it
+    # Per instance, subsets and other weights keep the region.
+    per = cost.instance_costs(pts, np.array([1, 2, 2]))
+    assert per[1] == (0.0, 1.0) and per[2][0] > 0
+    assert np.allclose(cost.subset([1, 2]).residuals(pts[1:]), cost.residuals(pts)[1:])
+    assert cost.with_weights(np.array([1.0, 0.0, 0.0]))(pts) == 0.0
+    # Where to push: the region's centre on the table, near the pile's centre.
+    assert np.linalg.norm(cost.target_xy(0.005) - [0.05, 0.0]) < 0.01
+    with pytest.raises(ValueError, match="non-empty"):
+        RegionCost(np.zeros((480, 640), bool), K_REF, T_REF, np.ones(3))
+
+
+def test_the_planner_pushes_pieces_into_the_region_and_never_picks_them(arm):
+    from shared.core.objective import RegionCost
+
+    kin, monitor = arm
+    pile = np.array([[0.05 + 0.012 * i, 0.012 * j, 0.005] for i in range(-2, 3) for j in range(-2, 3)])
+    region = region_of(pile)
+    # Two pieces: one in the pile, one 9 cm off it along +y.
+    a = box_keypoints((0.05, 0.0), (0.006, 0.006, 0.005), n=30, seed=1)
+    b = box_keypoints((0.05, 0.09), (0.006, 0.006, 0.005), n=30, seed=2)
+    pts, inst = np.vstack([a, b]), np.repeat([1, 2], 30)
+    cost = RegionCost(region, K_REF, T_REF, np.ones(len(pts)))
+    planner = Planner(kin, monitor, PlannerConfig(mode="push", seed=0))
+    res = planner.plan(pts, inst, cost, HOME_Q)
+    assert res.status == "action" and res.action_type == ACTION_PUSH, res.reason
+    k, start, end = decode_action(res.actions[0], kin.mount)
+    assert k == 2  # the piece off the pile
+    d = end[:2, 3] - start[:2, 3]
+    assert d[1] < 0 and abs(d[0]) < abs(d[1])  # towards the pile (−y)
+    assert math.sqrt(res.predicted_costs[0]) < 0.5 * math.sqrt(res.cost)
+    assert_safe(kin, monitor, res, planner)
+    # Both in the pile: done.
+    inside = np.vstack([a, box_keypoints((0.062, 0.012), (0.006, 0.006, 0.005), n=30, seed=2)])
+    assert planner.plan(inside, inst, cost.with_weights(np.ones(60)), HOME_Q).status == "done"
+    with pytest.raises(ValueError, match="reached by pushing"):
+        planner.plan(pts, inst, cost, HOME_Q, mode="pick_place")

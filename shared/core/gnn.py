@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -249,3 +250,18 @@ def rollout(model: ParticleGnn, points: np.ndarray, instance: np.ndarray, pusher
             states.append(p)
     out = torch.stack(states, 1).double().numpy()
     return out[0] if single else out
+
+
+def save_checkpoint(model, path, meta: dict | None = None) -> Path:
+    """Weights and config in one file, written atomically."""
+    from shared.files import save_torch
+
+    return save_torch(path, {"state_dict": model.state_dict(), "config": model.config_dict(), "meta": meta or {}})
+
+
+def load_checkpoint(path):
+    """(ParticleGnn in eval mode, meta) from `save_checkpoint`'s file."""
+    ck = torch.load(path, map_location="cpu", weights_only=True)
+    model = ParticleGnn(GnnConfig(**ck["config"]))
+    model.load_state_dict(ck["state_dict"])
+    return model.eval(), ck.get("meta", {})

@@ -119,6 +119,112 @@ class ReprojectionCost:
         return ReprojectionCost(self.intrinsics, self.world_to_camera, self.goal_uv[index], self.weights[index],
                                 self.image_hw, self.z_min_m, self.behind_penalty_px)
 
+    def with_weights(self, weights: np.ndarray) -> "ReprojectionCost":
+        """The same goal pixels with other weights (N,)."""
+        return ReprojectionCost(self.intrinsics, self.world_to_camera, self.goal_uv, weights, self.image_hw,
+                                self.z_min_m, self.behind_penalty_px)
+
+
+@dataclass
+class RegionCost:
+    """The goal as a region of the goal image rather than a pixel per keypoint: for granular material (debris),
+    where no piece has a goal of its own, only the pile has. Each keypoint's residual is its projection's
+    distance in pixels to the region (0 inside), squared; the cost is their weighted mean (px², as
+    ReprojectionCost, so the same tolerance applies: done when every piece is within it of the region).
+
+    region (H, W) bool: the goal image's pixels of the material, closed over gaps up to `closing_px` between
+    pieces so the pile is one region; intrinsics (3, 3) and world_to_camera (4, 4, world→camera) of the goal
+    camera; weights (N,) ≥ 0 of the N keypoints.
+    """
+
+    region: np.ndarray
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+    weights: np.ndarray
+    closing_px: int = 15
+    z_min_m: float = 0.01
+    behind_penalty_px: float | None = None
+
+    def __post_init__(self):
+        import cv2
+
+        self.region = np.asarray(self.region, dtype=bool)
+        self.intrinsics = np.asarray(self.intrinsics, dtype=np.float64)
+        self.world_to_camera = np.asarray(self.world_to_camera, dtype=np.float64)
+        self.weights = np.asarray(self.weights, dtype=np.float64)
+        if self.region.ndim != 2 or not self.region.any():
+            raise ValueError(f"the goal region must be a non-empty (H, W) mask, got shape {self.region.shape} with "
+                             f"{int(self.region.sum())} pixels")
+        if self.intrinsics.shape != (3, 3) or self.world_to_camera.shape != (4, 4):
+            raise ValueError("intrinsics must be (3, 3) and world_to_camera (4, 4)")
+        if self.weights.ndim != 1 or not np.isfinite(self.weights).all() or (self.weights < 0).any():
+            raise ValueError("weights must be (N,), finite and ≥ 0")
+        self.image_hw = self.region.shape
+        if self.closing_px > 0:
+            k = np.ones((self.closing_px, self.closing_px), np.uint8)
+            self.region = cv2.morphologyEx(self.region.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool)
+        # Distance (px) from every pixel to the nearest region pixel; 0 inside.
+        self._dist = cv2.distanceTransform((~self.region).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64)
+        if self.behind_penalty_px is None:
+            self.behind_penalty_px = float(np.hypot(*self.image_hw))
+
+    @property
+    def num_points(self) -> int:
+        return len(self.weights)
+
+    def distance_px(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (..., 2) → their distance (...,) to the region: bilinear in the image, and beyond its edge
+        the edge's distance plus how far beyond it lies."""
+        h, w = self._dist.shape
+        u = np.clip(uv[..., 0], 0, w - 1)
+        v = np.clip(uv[..., 1], 0, h - 1)
+        u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+        u1, v1 = np.minimum(u0 + 1, w - 1), np.minimum(v0 + 1, h - 1)
+        fu, fv = u - u0, v - v0
+        d = self._dist
+        inside = (d[v0, u0] * (1 - fu) * (1 - fv) + d[v0, u1] * fu * (1 - fv) + d[v1, u0] * (1 - fu) * fv
+                  + d[v1, u1] * fu * fv)
+        return inside + np.hypot(uv[..., 0] - u, uv[..., 1] - v)
+
+    def residuals(self, points: np.ndarray) -> np.ndarray:
+        """points (..., N, 3) world metres → squared distances to the region (..., N) px², with
+        ReprojectionCost's penalty behind the camera."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.shape[-2:] != (self.num_points, 3):
+            raise ValueError(f"points must be (..., {self.num_points}, 3), got {points.shape}")
+        uv, z = project(points, self.intrinsics, self.world_to_camera, self.z_min_m)
+        r2 = self.distance_px(uv) ** 2
+        behind = z < self.z_min_m
+        if behind.any():
+            r2 = np.where(behind, self.behind_penalty_px ** 2 * (1.0 + (self.z_min_m - z) / 0.1), r2)
+        return r2
+
+    __call__ = ReprojectionCost.__call__
+    rms_px = ReprojectionCost.rms_px
+    instance_costs = ReprojectionCost.instance_costs
+
+    def subset(self, index: np.ndarray) -> "RegionCost":
+        return self._like(self.weights[index])
+
+    def with_weights(self, weights: np.ndarray) -> "RegionCost":
+        return self._like(weights)
+
+    def _like(self, weights) -> "RegionCost":
+        out = RegionCost.__new__(RegionCost)
+        out.__dict__.update(self.__dict__)
+        out.weights = np.asarray(weights, dtype=np.float64)
+        return out
+
+    def target_xy(self, z_m: float) -> np.ndarray:
+        """World xy (2,) where the region's centre pixel looks at the plane z = z_m (metres): where to push."""
+        vs, us = np.nonzero(self.region)
+        ray_cam = np.linalg.solve(self.intrinsics, np.array([us.mean(), vs.mean(), 1.0]))
+        rot, t = self.world_to_camera[:3, :3], self.world_to_camera[:3, 3]
+        origin, ray = -rot.T @ t, rot.T @ ray_cam  # the camera centre and the ray, in the world
+        if abs(ray[2]) < 1e-9:
+            raise ValueError("the goal camera's view of its region is parallel to the table")
+        return (origin + ray * (z_m - origin[2]) / ray[2])[:2]
+
 
 @dataclass
 class GoalSequence:

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.core.dynamics import RigidPickPlace, RigidPush, planar_matrix
-from shared.core.objective import GoalSequence, ReprojectionCost
+from shared.core.objective import GoalSequence, RegionCost, ReprojectionCost
 
 log = logging.getLogger(__name__)
 
@@ -497,10 +497,14 @@ class Planner:
             return self._empty("done", action_type, now, stage, f"RMS error of every instance ≤ {tol} px "
                                f"(largest {rms:.1f} px)")
         q0 = np.asarray(q_current, float)
+        if mode == "pick_place" and isinstance(cost_fn, RegionCost):
+            raise ValueError("a goal region (granular material) is reached by pushing: use the push mode")
         if mode == "pick_place":
             res = self._plan_pick_place(points, instance, robust, aligns, q0, {int(k) for k in push_only})
         else:
             res = self._plan_push(points, instance, robust, aligns, q0)
+            if res.status == "refused" and isinstance(robust, RegionCost):
+                res = self._push_another_piece(points, instance, robust, q0, res)
         res.cost, res.stage = now, stage
         return res
 
@@ -512,6 +516,8 @@ class Planner:
         then not moving rigidly in the plane, or its correspondences are mostly wrong). Returns (cost,
         {instance: (θ, t, inliers)})."""
         c = self.cfg
+        if isinstance(cost_fn, RegionCost):  # no goal pixel per keypoint to align to: every piece counts
+            return cost_fn, {}
         weights = cost_fn.weights.copy()
         aligns = {}
         for k in np.unique(instance):
@@ -526,9 +532,7 @@ class Planner:
             inl = al[2]
             if c.reject_outliers and inl.sum() >= max(3, c.min_inlier_fraction * (cost_fn.weights[sel] > 0).sum()):
                 weights[sel[~inl]] = 0.0
-        robust = ReprojectionCost(cost_fn.intrinsics, cost_fn.world_to_camera, cost_fn.goal_uv, weights,
-                                  cost_fn.image_hw, cost_fn.z_min_m, cost_fn.behind_penalty_px)
-        return robust, aligns
+        return cost_fn.with_weights(weights), aligns
 
     def _met(self, points, instance, cost_fn, tol) -> bool:
         robust, _ = self.robust_cost(points, instance, cost_fn)
@@ -970,6 +974,18 @@ class Planner:
         end = start + d * (c.push_margin_m + np.maximum(dist, 0.0))[:, None]
         return start, end
 
+    def _push_another_piece(self, points, instance, cost_fn: RegionCost, q0, refused: PlanResult,
+                            tries: int = 4) -> PlanResult:
+        """Granular material: when no push helps the piece farthest off the region, the next ones in turn (up to
+        `tries`), each judged by its own distance, before the planner gives up."""
+        per = cost_fn.instance_costs(points, instance)
+        order = sorted((k for k, (ck, wk) in per.items() if wk > 0 and ck > 0), key=lambda k: -per[k][0] * per[k][1])
+        for k in order[1:tries + 1]:
+            res = self._plan_push(points, instance, cost_fn, {}, q0, target=k)
+            if res.status == "action":
+                return res
+        return refused
+
     def _rollout_push(self, points, instance, anchor, seq: np.ndarray):
         """seq (B, H, 3) push parameters → (states (B, H, N, 3), starts (B, H, 2), ends (B, H, 2), penalty
         (B,) px² for strokes that land on an instance or leave the screened region)."""
@@ -1007,11 +1023,12 @@ class Planner:
         if target is not None:  # judged by the target's own error (the push model moves it alone)
             w = np.zeros_like(cost_fn.weights)
             w[anchor] = cost_fn.weights[anchor]
-            cost_fn = ReprojectionCost(cost_fn.intrinsics, cost_fn.world_to_camera, cost_fn.goal_uv, w,
-                                       cost_fn.image_hw, cost_fn.z_min_m, cost_fn.behind_penalty_px)
+            cost_fn = cost_fn.with_weights(w)
         pts = points[anchor]
         init = aligns.get(int(k))
         t = np.zeros(2) if init is None else init[1]
+        if isinstance(cost_fn, RegionCost):  # towards the region's centre, on the anchor's height
+            t = cost_fn.target_xy(float(pts[:, 2].mean())) - pts[:, :2].mean(0)
         dist = float(np.linalg.norm(t))
         phi0 = float(math.atan2(t[1], t[0])) if dist > 1e-3 else 0.0
         h = c.push_horizon

@@ -57,6 +57,14 @@ class PlannerServiceConfig:
     # Each pose the registration compares turns the keypoints' descriptors as it turns the part in the goal
     # image, where the feature backend knows how (DAISY: not rotation invariant, but it turns by a rule).
     turn_descriptors: bool = True
+    # What the goal asks of the keypoints: "keypoints", a goal pixel each (Eq. 9 and the registration), or
+    # "region": the goal image's instances as one region to bring every keypoint into (granular material such
+    # as debris, where no piece has a goal of its own; push mode only; shared.core.objective.RegionCost).
+    objective: str = "keypoints"
+    # The push model the MPC rolls out: "rigid" (shared.core.dynamics.RigidPush) or "learned": the GNN of
+    # `d3f train-dynamics` (shared.core.gnn.LearnedPush) from dynamics_checkpoint (its dynamics.pt).
+    dynamics: str = "rigid"
+    dynamics_checkpoint: str = ""
     # The goal camera as given (a user's approximate calibration) corrected once per goal against the static
     # scene the rig's cameras see (shared.core.correspondence.refine_goal_camera): one frame set of `cameras`,
     # waited for at most frames_timeout_s (without one the camera is used as given).
@@ -122,6 +130,14 @@ class PlannerServiceConfig:
             raise ValueError("grasp_retries and max_failed_actions must be ≥ 1")
         if self.refine_goal_camera and not self.cameras:
             raise ValueError("refine_goal_camera needs the rig's `cameras`")
+        if self.objective not in ("keypoints", "region"):
+            raise ValueError(f"objective must be keypoints or region, got {self.objective!r}")
+        if self.objective == "region" and self.mode != "push":
+            raise ValueError("objective region (granular material) is reached by pushing: set mode: push")
+        if self.dynamics not in ("rigid", "learned"):
+            raise ValueError(f"dynamics must be rigid or learned, got {self.dynamics!r}")
+        if self.dynamics == "learned" and not self.dynamics_checkpoint:
+            raise ValueError("dynamics learned needs dynamics_checkpoint: the dynamics.pt of d3f train-dynamics")
 
     def planner_config(self):
         from shared.core.planning import PlannerConfig
@@ -187,6 +203,7 @@ class GoalModel:
     def __init__(self, cfg: PlannerServiceConfig, goal: Goal, backend=None):
         self.goal = goal
         self.registration, self.feature_weight = cfg.registration, cfg.feature_weight
+        self.objective = cfg.objective
         self.turn = backend.turned if backend is not None and cfg.turn_descriptors else None
         # The goal camera the cost uses: as given, until refine_camera corrects it.
         self.intrinsics = np.asarray(goal.intrinsics, np.float64)
@@ -290,9 +307,16 @@ class GoalModel:
 
     def cost(self, track: Track, priors: dict | None = None):
         """The Eq. 10 cost over the track's keypoints (ReprojectionCost): goal pixels from the registration
-        against the goal's instance masks where it has them (and `registration` is on), else Eq. 9."""
-        from shared.core.objective import ReprojectionCost
+        against the goal's instance masks where it has them (and `registration` is on), else Eq. 9. With the
+        region objective: every keypoint's distance to the goal's masks taken as one region (RegionCost)."""
+        from shared.core.objective import RegionCost, ReprojectionCost
 
+        if self.objective == "region":
+            self._check(track)
+            if self.goal.label_map is None or not (self.goal.label_map > 0).any():
+                raise ValueError("objective region needs the goal's instance masks (its label_map) to know the region")
+            return RegionCost(self.goal.label_map > 0, self.intrinsics, self.world_to_camera,
+                              np.ones(len(track.points)))
         eq9, reg = self.goal_pixels(track, priors)
         best = reg if reg is not None else eq9
         return ReprojectionCost(self.intrinsics, self.world_to_camera, best.uv, best.confidence,
@@ -317,6 +341,23 @@ def _producer_id(track: Track, k: int) -> int:
     return int(k)
 
 
+def push_model(cfg: PlannerServiceConfig):
+    """The MPC's push model for `cfg.dynamics`: None (the planner's rigid default) or the learned GNN."""
+    if cfg.dynamics != "learned":
+        return None
+    from pathlib import Path
+
+    from shared.core.gnn import LearnedPush, load_checkpoint
+
+    path = Path(cfg.dynamics_checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"dynamics_checkpoint {path} does not exist: train it with `d3f train-dynamics "
+                                f"--task debris --out {path.parent}` (d3f eval --task debris does when absent)")
+    model, meta = load_checkpoint(path)
+    log.info("push dynamics: the GNN of %s (trained on %s)", path, meta.get("task", "?"))
+    return LearnedPush(model)
+
+
 class ClosedLoop:
     """The planner's control loop; see the module doc. `run()` until the loop ends or `stop` is set.
 
@@ -339,7 +380,8 @@ class ClosedLoop:
         self.stop = stop or threading.Event()
         self.mount = ArmMount(cfg.base_xyz_m, cfg.base_rpy_rad)
         self.kin = Gen3Kinematics(mount=self.mount)
-        self.planner = Planner(self.kin, SafetyMonitor(self.kin, SafetyLimits(**cfg.limits)), cfg.planner_config())
+        self.planner = Planner(self.kin, SafetyMonitor(self.kin, SafetyLimits(**cfg.limits)), cfg.planner_config(),
+                               push_model=push_model(cfg))
         self.backend = None if cfg.features == "color" else make_feature_backend(cfg.features)
         self.home: np.ndarray | None = np.asarray(cfg.home_joints_rad, float) if cfg.home_joints_rad else None
         self.model: GoalModel | None = None  # the goal's model, once the goal is there
@@ -619,7 +661,7 @@ class ClosedLoop:
         for k, x in ident.items():
             if x in self.set_aside:
                 weights[np.asarray(track.instance) == k] = 0.0
-        return dataclasses.replace(cost, weights=weights)
+        return cost.with_weights(weights)
     def _refine_camera(self, model: GoalModel, track: Track) -> None:
         """Once per goal, before the first plan (the arm at home, the objects at rest): the goal camera
         corrected against one frame set; without frames, or a correction out of bounds, it stays as given."""

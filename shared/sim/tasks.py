@@ -242,6 +242,16 @@ def goal_iou(world, ep: Episode, goal_seg: np.ndarray, final_seg: np.ndarray) ->
     return float(np.mean([mask_iou(goal_seg == i, final_seg == i) for i in scored]))
 
 
+def pieces_inside(world, ep: Episode, margin_m: float = 0.01) -> float:
+    """Granular tasks: the fraction of scored pieces whose centre lies within the goal pile's disc (world xy:
+    the goal positions' centre, out to the farthest goal position plus `margin_m`, about a piece's size)."""
+    goal_xy = np.array([ep.goal[n][0][:2] for n in ep.scored], float)
+    centre = goal_xy.mean(0)
+    radius = float(np.linalg.norm(goal_xy - centre, axis=1).max()) + margin_m
+    now = np.array([world.object_transform(n)[:2, 3] for n in ep.scored], float)
+    return float((np.linalg.norm(now - centre, axis=1) <= radius).mean())
+
+
 def score_final_state(world, ep: Episode, goal: GoalImage, reference: str = "reference") -> float:
     final = world.render(reference, noise=False)
     return goal_iou(world, ep, goal.seg, final.seg)
