@@ -210,6 +210,9 @@ def _evaluate(args) -> int:
         print(json.dumps(report, indent=1))
     else:
         print(evaluation.format_table(rows))
+        aside = [f"{r.task} seed {r.seed}: {name} (IoU {iou:.2f})" for r in results for name, iou in r.set_aside.items()]
+        if aside:
+            print("left where they were (set aside): " + "; ".join(aside))
         print(f"results: {out / 'results.json'}, chart: {out / 'fig5.png'}")
     return 0
 

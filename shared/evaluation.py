@@ -36,9 +36,10 @@ log = logging.getLogger("d3f.eval")
 # d3fields with the rigid push model (debris: what the learned dynamics are compared with).
 METHODS = ("d3fields", "2d", "rigid")
 PLANNER_MODE = {"rearrange": "pick_place", "push": "push", "debris": "push"}  # the task → the planner's mode
-# Per task, the planner settings of its goal kind (before the evaluation's own sets, which may change them):
-# debris is granular, its goal a region to push every piece into, with more pushes than one object needs.
-TASK_PLANNER_SETS = {"debris": ["objective=region", "max_actions=12"]}
+# Per task, the settings of its kind of goal, per service (before the evaluation's own sets, which may change
+# them): debris is granular, its goal a region to push every piece into, with more pushes than one object
+# needs, and fewer keypoints per piece: 8, as the learned dynamics are trained (a piece is a centimetre).
+TASK_SETS = {"debris": {"planner": ["objective=region", "max_actions=12"], "fusion": ["per_instance=8"]}}
 STAGES = ("sim", "extractor", "fusion", "tracker", "planner", "arm")  # the services an episode runs
 
 
@@ -92,6 +93,8 @@ class EpisodeResult:
     # debris: the fraction of pieces inside the goal pile's region at the start and the end (in process)
     inside_start: float | None = None
     inside_final: float | None = None
+    # in process: the objects the loop left where they were (set aside), with their final mask IoU to the goal
+    set_aside: dict = field(default_factory=dict)
     mode: str = "in-process"  # or services
 
 
@@ -112,7 +115,7 @@ def episode_sets(cfg: EvalConfig, task: str, seed: int, style: str, method: str)
             raise ValueError(f"{cfg.deployment}: no {service} process; an episode needs one")
         name[service] = procs[0]
     planner = name["planner"]
-    task_sets = [f"{planner}.{kv}" for kv in TASK_PLANNER_SETS.get(task, [])]
+    task_sets = [f"{name[svc]}.{kv}" for svc, kvs in TASK_SETS.get(task, {}).items() for kv in kvs]
     dynamics = []
     if task == "debris" and method == "d3fields":
         dynamics = [f"{planner}.dynamics=learned", f"{planner}.dynamics_checkpoint={ensure_dynamics(cfg, task)}"]
@@ -287,6 +290,10 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
                                                goal.world_to_camera), 2)}
         if task == "debris":
             result.inside_start, result.inside_final = inside_start, pieces_inside(world, ep)
+        final_seg = world.render("reference", noise=False).seg
+        by_id = {o.instance: o.name for o in world.objects}
+        result.set_aside = {by_id[i]: round(mask_iou(goal.seg == i, final_seg == i), 3)
+                            for i in sorted(loop.set_aside) if i in by_id}
         if io.tracks and model is not None and model.objective == "keypoints":
             first = io.tracks[0]
             names = _instance_objects(first, looks[first.stamp_ns]["views"], world)
@@ -389,7 +396,9 @@ def summarise(results: list[EpisodeResult]) -> list[dict]:
                          registered=mean_acc("registered"), actions=float(np.mean([r.actions for r in rs])),
                          seconds=float(np.mean([r.seconds for r in rs])),
                          inside_final=float(np.mean([r.inside_final for r in rs])) if all(
-                             r.inside_final is not None for r in rs) else None))
+                             r.inside_final is not None for r in rs) else None,
+                         # objects left where they were although their mask overlaps its goal by < 0.8
+                         set_aside_below_08=sum(v < 0.8 for r in rs for v in r.set_aside.values())))
     return rows
 
 

@@ -99,7 +99,7 @@ def test_debris_episodes_push_into_a_region_with_the_learned_dynamics_or_the_rig
     for stages in (learned, rigid):
         p = stages.planner
         assert (p.mode, p.objective, p.max_actions) == ("push", "region", 4)  # the evaluation's sets win
-        assert stages.sim.task == "debris" and stages.sim.seed == 3
+        assert stages.sim.task == "debris" and stages.sim.seed == 3 and stages.fusion.per_instance == 8
     assert learned.planner.dynamics == "learned" and learned.planner.dynamics_checkpoint == str(ck.resolve())
     assert rigid.planner.dynamics == "rigid" and push_model(rigid.planner) is None
     from shared.core.gnn import LearnedPush
