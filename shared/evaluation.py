@@ -124,6 +124,11 @@ def episode_sets(cfg: EvalConfig, task: str, seed: int, style: str, method: str)
         f"{planner}.mode={PLANNER_MODE[task]}", f"{name['fusion']}.descriptors={'single_view' if method == '2d' else 'fused'}"]
 
 
+# How the evaluation trains the learned dynamics it needs (`d3f train-dynamics --task T --episodes 12
+# --held-out 3 --steps 800` gives the same): measured here, about 10 min on two cores.
+DYNAMICS_RECIPE = dict(episodes=12, held_out=3, steps=800, seed=0, pushes_per_episode=3)
+
+
 def ensure_dynamics(cfg: EvalConfig, task: str) -> str:
     """The learned push dynamics of `task` (cfg.dynamics_dir/TASK/dynamics.pt), trained first when absent
     (`d3f train-dynamics`'s recipe and defaults, with its progress bars); returns the checkpoint's path."""
@@ -134,7 +139,7 @@ def ensure_dynamics(cfg: EvalConfig, task: str) -> str:
         from shared.training import train_dynamics
 
         log.info("no learned %s dynamics at %s: training them (simulated pushes, then the GNN)", task, path)
-        m = train_dynamics(task, path.parent)
+        m = train_dynamics(task, path.parent, **DYNAMICS_RECIPE)
         log.info("%s dynamics: held-out mean error %.1f mm (keypoints left still: %.1f mm)", task,
                  1e3 * m["gnn_mean_error_m"], 1e3 * m["constant_mean_error_m"])
     return str(path.resolve())

@@ -89,12 +89,14 @@ def test_record_publisher_then_query_ranges_and_latest(tmp_path, hub):
         frame = RgbdFrame(rig=RIG, camera_id="0", color=np.full((24, 32, 3), 7, np.uint8),
                           depth=np.ones((24, 32), np.float32), intrinsics=np.array([[30.0, 0, 16], [0, 30, 12], [0, 0, 1]]),
                           world_to_camera=np.eye(4))
+        # Blocking puts: the recorder must write all it receives, and a loaded link may drop a droppable put.
+        lossless = Lossless(pub)
         for i in range(120):
-            pub.publish(keys.heartbeat(RIG, "a"), beat(i, service="a"))
+            lossless.publish(keys.heartbeat(RIG, "a"), beat(i, service="a"))
             published["a"] += 1
             if i % 3 == 0:
                 frame.seq, frame.stamp_ns = i, 10_000 + i
-                pub.publish(keys.rgbd(RIG, "0"), frame)
+                lossless.publish(keys.rgbd(RIG, "0"), frame)
                 published["b"] += 1
             time.sleep(0.004)
         total = sum(published.values())
@@ -150,8 +152,9 @@ def test_kill_9_keeps_everything_up_to_the_last_flush(tmp_path):
         # The recorder is ready once its queryable answers with something it recorded (its own heartbeat).
         assert wait_for(lambda: proc.poll() is None and len(list(pub.session.get(keys.everything(RIG), timeout=0.5))),
                         60, 0.2), proc.stderr.read().decode()[-2000:] if proc.poll() is not None else "not ready"
+        lossless = Lossless(pub)  # a prefix of what was sent must be there: no put may be dropped on the way
         for i in range(300):
-            pub.publish(keys.heartbeat(RIG, "a"), beat(i))
+            lossless.publish(keys.heartbeat(RIG, "a"), beat(i))
             sent_at.append(time.monotonic())
             time.sleep(0.005)
         killed_at = time.monotonic()
