@@ -39,7 +39,12 @@ PLANNER_MODE = {"rearrange": "pick_place", "push": "push", "debris": "push"}  # 
 # Per task, the settings of its kind of goal, per service (before the evaluation's own sets, which may change
 # them): debris is granular, its goal a region to push every piece into, with more pushes than one object
 # needs, and fewer keypoints per piece: 8, as the learned dynamics are trained (a piece is a centimetre).
-TASK_SETS = {"debris": {"planner": ["objective=region", "max_actions=12"], "fusion": ["per_instance=8"]}}
+# Its MPC is smaller too (one push deep, 24 × 3 candidates): a learned rollout of every piece's keypoints costs
+# ~0.1 s per 1 cm of stroke for 24 candidates here, and the rigid model is run with the same settings.
+TASK_SETS = {"debris": {
+    "planner": ["objective=region", "max_actions=12",
+                "planning={samples: 24, iterations: 3, push_horizon: 1, max_push_m: 0.12, tolerance_px: 3.0}"],
+    "fusion": ["per_instance=8"]}}
 STAGES = ("sim", "extractor", "fusion", "tracker", "planner", "arm")  # the services an episode runs
 
 
