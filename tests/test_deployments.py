@@ -202,7 +202,7 @@ def test_the_demo_deployment_completes_an_episode_across_two_hosts_over_tls(two_
         assert router.last("final"), (router.lines[-1:], logs_tail())
         iou = router.last("iou")
         assert 0.0 <= iou <= 1.0
-        assert router.last("loop") == "limit" and router.last("actions") == 1, router.lines[-1:]
+        assert router.last("loop") == "limit" and router.last("actions") == 1, (router.lines[-1:], logs_tail())
         print(f"episode {router.last('task')} ended across two hosts: loop {router.last('loop')} after "
               f"{router.last('actions')} actions, IoU {router.last('iou_start'):.3f} → {iou:.3f} "
               f"in {time.monotonic() - t0:.0f} s")

@@ -16,7 +16,7 @@ from shared.bus import Bus
 from shared.config import BusConfig
 from shared.core.synth import SynthScene
 from shared.messages import ErrorReport, Heartbeat, InstanceMasks, KeypointSet, RgbdFrame
-from tests.conftest import free_port, wait_for, wait_subscribed
+from tests.conftest import Lossless, free_port, wait_for, wait_subscribed
 
 RIG = "inputs"
 # The synthetic scene's instances 1, 2, 3 travel under these producer ids: sparse, and one far beyond the
@@ -73,14 +73,17 @@ def _masks(v, seg, seq, ids=IDS, stamp_ns=None):
 def _publish_set(s, seq, masks=None, depth=None):
     """One frame set, every part with the same capture stamp (sets are told apart by capture time; the
     stamp is returned); `masks`: camera id → InstanceMasks or raw payload bytes to send instead."""
-    hub = s["hub"]
+    import zenoh
+
+    # Blocking puts: each test waits for what its one set leads to, and a loaded link drops droppable puts.
+    hub = Lossless(s["hub"])
     # Distinct captures: further apart than the fusion's set tolerance (50 ms), however fast tests follow.
     stamp = s["last_stamp"][0] = max(time.time_ns(), s["last_stamp"][0] + 200_000_000)
     for v, seg in zip(s["views"], s["segs"]):
         hub.publish(keys.rgbd(RIG, v.camera_id), _frame(v, seq, None if depth is None else depth(v), stamp))
         m = (masks or {}).get(v.camera_id, _masks(v, seg, seq, stamp_ns=stamp))
         if isinstance(m, bytes):
-            hub.session.put(keys.masks(RIG, v.camera_id), m)
+            hub.session.put(keys.masks(RIG, v.camera_id), m, congestion_control=zenoh.CongestionControl.BLOCK)
         else:
             hub.publish(keys.masks(RIG, v.camera_id), dataclasses.replace(m, stamp_ns=stamp))
     return stamp
