@@ -139,7 +139,8 @@ def seven_scenes_descriptors(seven_scenes, tmp_path_factory):
 def recorded_push_episode(tmp_path_factory):
     """A short closed-loop episode in process (push, seed 11, the deployment's loop, at most two actions),
     recorded as the services would have put it on the bus (`d3f eval --record`): (EpisodeResult, the .mcap).
-    Once per run: tests/test_evaluation.py scores it, tests/test_foxglove.py reads its recording."""
+    Once per run: tests/test_evaluation.py scores it, tests/test_viewer_foxglove.py reads its recording (named to
+    come after it, so that its worker finds the episode made rather than waits for it)."""
     from shared import evaluation
 
     folder = tmp_path_factory.getbasetemp().parent / "recorded-episodes"
