@@ -26,7 +26,7 @@ demo-local: $(STAMP)
 	.venv/bin/d3f demo --out $(OUT)
 
 # Three workers, one test file each at a time: most tests wait on service processes, sockets or the simulated
-# arm's clock, so three files keep the two cores of a small machine busy (measured here: 313 s against 410 s
+# arm's clock, so three files keep the two cores of a small machine busy (measured here at 591 tests: 313 s against 410 s
 # with two workers). TEST_WORKERS=0 runs them one after another.
 TEST_WORKERS ?= 3
 test: $(STAMP)
