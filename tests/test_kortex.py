@@ -8,6 +8,7 @@ import concurrent.futures
 import importlib
 import json
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -311,7 +312,9 @@ def test_a_stalled_control_thread_is_caught_by_the_deadman_within_100_ms(rig, ki
 
     rep = ctl.move_joints(q0 + np.eye(7)[0] * 0.4, speed_scale=0.8, on_tick=stall_at_15)
     assert not rep.completed and "deadman" in rep.reason
-    t_stall = stall["t"]
+    # On a loaded host the control thread may stall by itself before tick 15: the deadman must catch that
+    # stall the same way (judged from the last fresh command, whichever stall it was).
+    t_stall = stall.get("t", math.inf)
     fresh = [c for c in gen3.calls_of("SendJointSpeedsCommand") if c.t < t_stall and any(c.detail)]
     last = fresh[-1]
     stop = next(c for c in gen3.calls_of("Stop") if c.t > last.t)
