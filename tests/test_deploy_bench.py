@@ -1,5 +1,8 @@
+import json
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -139,9 +142,15 @@ def _band_points(views, per_view: int, seed: int = 0) -> torch.Tensor:
 
 
 def test_measure_reports_time_and_memory():
-    # Three runs: the peak is the largest of them, so one reading skewed by another thread of this process (a
-    # test worker's) freeing memory at the same moment does not decide it.
-    secs, peak, out = measure(lambda: np.ones(20_000_000).sum(), repeats=3)
+    """`measure` as `d3f bench` runs it: in a process of its own. In a test worker another test's leftover
+    thread (a session's, a supervisor's) can free memory while the array is resident, which hides it from the
+    high-water mark; `make bench` has no such neighbours."""
+    code = ("import json, numpy as np; from shared.bench import measure; "
+            "s, p, o = measure(lambda: np.ones(20_000_000).sum(), repeats=3); "
+            "print(json.dumps([s, p, float(o)]))")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    secs, peak, out = json.loads(run.stdout.strip().splitlines()[-1])
     assert secs > 0 and out == 20_000_000
     if peak is not None:  # /proc/self/clear_refs may be unavailable in some sandboxes
         assert peak > 100  # MiB: the 160 MB array
