@@ -409,9 +409,6 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # MuJoCo's EGL set-up announces optional modules
-    from shared import workflows
-    from shared.core.datasets import DatasetError
-
     try:
         if args.command == "service":
             return manifests()[args.name].main()(args.args)
@@ -423,6 +420,10 @@ def main(argv: list[str] | None = None) -> int:
             return up(args.config, args.logs, args.port, args.set, args.episode, args.timeout)
         if args.command in operations.COMMANDS:
             return operations.run(args)
+        # Imported here, not above: a service process (every `d3f service`) has no use for torch unless its
+        # own stage needs it, and importing it costs each process 2 s of CPU.
+        from shared import workflows
+
         if args.command == "query":
             out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)
             print(f"{args.out}: {len(out['dist'])} points, {int(out['valid'].sum())} valid")
@@ -499,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
                 bench.print_results(results)
                 if "contention" in results:
                     bench_contention.print_contention(results["contention"])
-    except (DatasetError, ValueError, OSError, RuntimeError) as exc:  # OSError: e.g. an --out that cannot be written
+    except (ValueError, OSError, RuntimeError) as exc:  # a DatasetError is a ValueError; OSError: e.g. an --out that cannot be written
         print(f"d3f {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -25,7 +25,8 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 0.8
 # The thread-count variables of the numeric libraries (read by a library when it loads: they reach the
 # processes a service starts, and the libraries it loads later).
-THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+# What torch (intra-op), BLAS and OpenCV read at import: a library imported after the budget is set starts with it.
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 
 
 def thread_budget(threads: int) -> int:
@@ -42,15 +43,18 @@ def thread_budget(threads: int) -> int:
         return 0
     for var in THREAD_ENV:
         os.environ[var] = str(threads)
-    import cv2
-    import torch
-
-    torch.set_num_threads(threads)
-    try:
-        torch.set_num_interop_threads(threads)
-    except RuntimeError:  # settable once, before the first inter-op work; the intra-op pool is what matters
-        pass
-    cv2.setNumThreads(threads)
+    # The pools of the libraries already loaded are set here; one imported later reads the variables above. So
+    # a service that never needs torch (the router, the arm, the sim) does not pay 2 s of CPU importing it.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+        try:
+            torch.set_num_interop_threads(threads)
+        except RuntimeError:  # settable once, before the first inter-op work; the intra-op pool is what matters
+            pass
+    cv2 = sys.modules.get("cv2")
+    if cv2 is not None:
+        cv2.setNumThreads(threads)
     return threads
 
 
