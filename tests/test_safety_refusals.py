@@ -270,3 +270,63 @@ def test_a_non_finite_reading_during_a_motion_stops_it_at_the_last_checked_targe
         arm.advance(0.01)
         ctl.tick()
     assert len(arm.sent) == n  # held once; idle ticks with the bad reading send nothing more
+
+
+# -- a failure while stopping ---------------------------------------------------------------------------------
+class _BrokenLink(ScriptedArm):
+    """Joint targets raise from the `fail_from`-th on (the link died mid-motion), so the checked hold after the
+    failure raises too; `halt`, the backend's own stop without a target, still works and is counted."""
+
+    def __init__(self, q0, fail_from: int):
+        super().__init__(q0)
+        self.fail_from, self.halts = fail_from, 0
+
+    def send_joint_target(self, q_rad) -> None:
+        if len(self.sent) + 1 >= self.fail_from:
+            raise ConnectionError("link lost")
+        super().send_joint_target(q_rad)
+
+    def halt(self) -> None:
+        self.halts += 1
+
+
+def test_a_motion_whose_stop_fails_too_ends_in_the_backends_halt_and_the_error_is_raised(kin):
+    arm = _BrokenLink(HOME, fail_from=6)
+    ctl = ArmController(arm, kin, clock=lambda: arm.t)
+    with pytest.raises(ConnectionError, match="link lost"):
+        ctl.move_joints(HOME + np.eye(7)[0] * 0.3)
+    assert len(arm.sent) == 5 and arm.halts == 1  # the hold at the last target raised: halted instead
+    assert not ctl.moving
+
+
+def test_the_arm_service_stops_through_the_same_path_and_keeps_serving(kin, tmp_path):
+    """A backend failure outside a motion (the service's stop command) takes the controller's one path: a
+    checked hold, else the backend's halt; the failure is reported and the next step runs."""
+    from shared.pipeline.arm import ArmService, ArmServiceConfig
+
+    class Bus:
+        def __init__(self):
+            self.errors = []
+
+        def subscribe(self, *a, **k):
+            pass
+
+        def publish(self, key, msg):
+            pass
+
+        def report_error(self, key, message):
+            self.errors.append(message)
+
+    arm = _BrokenLink(HOME, fail_from=1)
+    bus = Bus()
+    service = ArmService(ArmServiceConfig(rig="r", operator_socket=str(tmp_path / "op" / "arm.sock")), bus,
+                         backend=arm)
+    try:
+        service.urgent.set()  # a stop command arrived
+        service.step()
+        assert arm.halts == 1 and any(e.startswith("stop failed: ConnectionError: link lost") for e in bus.errors), \
+            bus.errors
+        service.step()  # still serving
+    finally:
+        service.close()  # the link is still dead: closing halts the arm instead of raising
+    assert arm.halts >= 2

@@ -290,14 +290,7 @@ class ArmService:
         report it, keep serving."""
         log.exception("%s failed", what)
         self.bus.report_error(self.command_key, f"{what} failed: {type(exc).__name__}: {exc}")
-        try:
-            self.ctl.stop(f"{what} failed")
-        except Exception:
-            log.exception("holding after the failure failed; halting")
-            try:
-                self.backend.halt()
-            except Exception:
-                log.exception("halting failed: the arm may still be moving")
+        self.ctl.stop_or_halt(f"{what} failed")
 
     def step(self) -> None:
         """One control period: a pending stop, then at most one command, then the state. Nothing a backend
@@ -327,9 +320,11 @@ class ArmService:
         self._report_drops()
 
     def close(self) -> None:
+        """Stop the arm (a checked hold, else the backend's halt: a dead link must not keep the service from
+        closing its backend), then close the backend."""
         self.operator.close()
         try:
-            self.ctl.stop("service stopping")
+            self.ctl.stop_or_halt("service stopping")
         finally:
             self.backend.close()
 

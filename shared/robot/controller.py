@@ -190,10 +190,15 @@ class ArmController:
             self.watchdog.disarm()
 
     def _stop_after(self, exc: BaseException) -> None:
-        """Stop the arm after an exception in a motion; if even the checked hold fails, halt without one."""
+        """Stop the arm after an exception in a motion."""
         log.error("motion failed (%s: %s): stopping the arm", type(exc).__name__, exc)
+        self.stop_or_halt(f"motion failed: {type(exc).__name__}")
+
+    def stop_or_halt(self, reason: str) -> None:
+        """After a failure: hold a checked configuration (`stop`); if even that raises, the backend's plain halt,
+        without one. Never raises: it is what runs when something else already went wrong."""
         try:
-            self.stop(f"motion failed: {type(exc).__name__}")
+            self.stop(reason)
         except Exception:
             log.exception("holding after the failure failed too; halting")
             try:
