@@ -128,8 +128,11 @@ def _set_path(data: dict, dotted: str, value: str) -> None:
     node[parts[-1]] = yaml.safe_load(value)
 
 
-def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | None = None) -> T:
-    """Load `cls` from a YAML file (optional) and `key.sub=value` overrides; logs the result once."""
+def load_data(path: str | Path | None = None, overrides: list[str] | None = None,
+              sections: tuple[str, ...] | None = None) -> dict:
+    """The mapping of a YAML file (optional) with `key.sub=value` overrides applied. `sections`: keep only these
+    top-level keys of the file, and refuse overrides of any other (a command that reads one part of a
+    service's config, e.g. its `rig` and `bus`)."""
     data: dict = {}
     if path is not None:
         p = Path(path)
@@ -138,12 +141,22 @@ def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | No
         data = yaml.safe_load(p.read_text()) or {}
         if not isinstance(data, dict):
             raise ConfigError(f"config file {p} must hold a mapping")
+        if sections is not None:
+            data = {k: data[k] for k in sections if k in data}
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r} must look like key.sub=value")
         k, v = item.split("=", 1)
-        _set_path(data, k.strip(), v)
-    cfg = from_dict(cls, data, cls.__name__)
+        k = k.strip()
+        if sections is not None and k.split(".")[0] not in sections:
+            raise ConfigError(f"override {k!r}: only {', '.join(sections)} apply here")
+        _set_path(data, k, v)
+    return data
+
+
+def load(cls: type[T], path: str | Path | None = None, overrides: list[str] | None = None) -> T:
+    """Load `cls` from a YAML file (optional) and `key.sub=value` overrides; logs the result once."""
+    cfg = from_dict(cls, load_data(path, overrides), cls.__name__)
     log.info("config %s: %s", cls.__name__, dataclasses.asdict(cfg))
     return cfg
 

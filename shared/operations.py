@@ -14,10 +14,8 @@ import threading
 import time
 from pathlib import Path
 
-import yaml
-
 from shared import acl, keys, security
-from shared.config import BusConfig, ConfigError, _set_path, from_dict
+from shared.config import BusConfig, from_dict, load_data
 from shared.files import write_text
 
 log = logging.getLogger(__name__)
@@ -138,23 +136,7 @@ def _zenoh_config(args) -> int:
 # -- bus clients ----------------------------------------------------------------------------------------------
 def bus_from(config: str | None, overrides: list[str], rig: str | None) -> tuple[str, BusConfig]:
     """(rig, BusConfig) from a service's YAML (only its `rig` and `bus` sections) and `--set` overrides."""
-    data: dict = {}
-    if config:
-        p = Path(config)
-        if not p.is_file():
-            raise ConfigError(f"config file {p} does not exist")
-        raw = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(raw, dict):
-            raise ConfigError(f"config file {p} must hold a mapping")
-        data = {k: raw[k] for k in ("rig", "bus") if k in raw}
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} must look like key.sub=value")
-        k, v = item.split("=", 1)
-        k = k.strip()
-        if k != "rig" and not k.startswith("bus."):
-            raise ConfigError(f"override {k!r}: only rig and bus.* apply here")
-        _set_path(data, k, v)
+    data = load_data(config, overrides, sections=("rig", "bus"))
     bus = from_dict(BusConfig, data.get("bus") or {}, "bus")
     return rig or str(data.get("rig", "default")), bus
 

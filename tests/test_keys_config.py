@@ -41,3 +41,22 @@ def test_config_errors_are_clear(tmp_path):
         load(BusConfig, tmp_path / "missing.yaml")
     with pytest.raises(ConfigError, match="key.sub=value"):
         load(BusConfig, None, ["nonsense"])
+
+
+def test_a_command_reading_part_of_a_service_config_keeps_only_those_sections(tmp_path):
+    """`d3f health --config deploy/services/fusion.yaml` reads the file's rig and bus only: the rest of the
+    service's sections are dropped, an override of them is refused by name, a bus override applies."""
+    from shared.config import load_data
+    from shared.operations import bus_from
+
+    cfg = tmp_path / "fusion.yaml"
+    cfg.write_text("rig: lab\nbus: {mode: client, connect: [tcp/127.0.0.1:7447]}\nper_instance: 60\n")
+    assert load_data(cfg, ["bus.mode=peer"], sections=("rig", "bus")) == {
+        "rig": "lab", "bus": {"mode": "peer", "connect": ["tcp/127.0.0.1:7447"]}}
+    with pytest.raises(ConfigError, match=r"^override 'per_instance': only rig, bus apply here$"):
+        load_data(cfg, ["per_instance=3"], sections=("rig", "bus"))
+    rig, bus = bus_from(str(cfg), ["bus.mode=peer"], None)
+    assert rig == "lab" and bus.mode == "peer"
+    assert bus_from(str(cfg), [], "other")[0] == "other"  # --rig wins over the file
+    with pytest.raises(ConfigError, match="does not exist"):
+        bus_from(str(tmp_path / "absent.yaml"), [], None)

@@ -52,10 +52,8 @@ from __future__ import annotations
 
 import logging
 import os
-import stat
 import threading
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -65,6 +63,7 @@ from shared.robot import description as gen3
 from shared.robot.angles import JointUnwrapper, hardware_offsets
 from shared.robot.safety import SafetyError, SafetyLimits, StateFault, StateMonitor
 from shared.robot.trajectory import resample, velocity_at
+from shared.security import SecretError, check_private_file
 
 log = logging.getLogger("d3f.arm.kortex")
 
@@ -105,19 +104,10 @@ def load_credentials(credentials_file: str = "", username_env: str = USERNAME_EN
     The file holds one line `username:password`; it must be a regular file of this user that no one else may
     read (mode 0600 or stricter). Raises KortexCredentialsError, naming where it looked, never the password."""
     if credentials_file:
-        path = Path(credentials_file).expanduser()
         try:
-            st = path.stat()
-        except OSError as exc:
-            raise KortexCredentialsError(f"Kortex credentials file {path} cannot be read: {exc.strerror}") from None
-        if not stat.S_ISREG(st.st_mode):
-            raise KortexCredentialsError(f"Kortex credentials file {path} is not a regular file")
-        if st.st_uid != os.getuid():
-            raise KortexCredentialsError(f"Kortex credentials file {path} belongs to uid {st.st_uid}, not to "
-                                         f"this user ({os.getuid()})")
-        if st.st_mode & 0o077:
-            raise KortexCredentialsError(f"Kortex credentials file {path} may be read by other users (mode "
-                                         f"{oct(st.st_mode & 0o777)}); chmod 600 it")
+            path = check_private_file(credentials_file, "Kortex credentials file")
+        except SecretError as exc:
+            raise KortexCredentialsError(str(exc)) from None
         lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
         if not lines or ":" not in lines[0]:
             raise KortexCredentialsError(f"Kortex credentials file {path} must hold one line username:password")
