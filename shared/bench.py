@@ -11,7 +11,6 @@ import logging
 import os
 import platform
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -720,27 +719,25 @@ def _proc_sample(pid: int) -> tuple[float, float] | None:
         return None
 
 
-def _start_service(name: str, port: int, sets: list[str], log_dir: Path) -> subprocess.Popen:
-    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`; its thread budget
-    comes from that config (`threads`), as under `d3f up`."""
+def _start_service(name: str, port: int, sets: list[str], log_dir: Path):
+    """`d3f service NAME` with its deploy config, joined to the bench's session on `port`, started as `d3f up`
+    starts its processes (`deployment.Supervised`: it dies with the bench); its thread budget comes from that
+    config (`threads`), as under `d3f up`."""
+    from shared.deployment import Supervised
+
     repo = Path(__file__).resolve().parents[1]
     args = [sys.executable, "-m", "shared.cli", "service", name, "--config", f"deploy/services/{name}.yaml",
             "--set", f"rig={PIPELINE_RIG}", "--set", f"bus.connect=[tcp/127.0.0.1:{port}]"]
     for s in sets:
         args += ["--set", s]
-    out = open(log_dir / f"{name}-{len(list(log_dir.iterdir()))}.log", "w")
-    env = dict(os.environ, PYTHONPATH=str(repo))
-    return subprocess.Popen(args, cwd=repo, stdout=out, stderr=subprocess.STDOUT, env=env)
+    log = log_dir / f"{name}-{len(list(log_dir.iterdir()))}.log"
+    proc = Supervised(name, args, log, dict(os.environ, PYTHONPATH=str(repo)), cwd=repo)
+    proc.start()
+    return proc
 
 
 def _stop(procs: dict, name: str) -> None:
-    p = procs.pop(name)
-    p.send_signal(signal.SIGTERM)
-    try:
-        p.wait(5)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait()
+    procs.pop(name).stop()
 
 
 class _PipelineProbe:
@@ -1346,7 +1343,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
     log_dir = Path(tempfile.mkdtemp(prefix="d3f-bench-pipeline-"))
     port = _free_port()
     probe = _PipelineProbe(port, views, segs)
-    procs: dict[str, subprocess.Popen] = {}
+    procs: dict = {}  # name → deployment.Supervised
     out = {"cameras": len(views), "image": list(views[0].color.shape[:2]), "backend": "daisy",
            "feature_dtype": feature_dtype, "camera_rate_hz": camera_rate_hz, "logs": str(log_dir),
            "targets": PIPELINE_TARGETS, "variants": {}, "load_average_1min_at_start": os.getloadavg()[0],
@@ -1379,7 +1376,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
                     running["tracker"] = tracker_sets
                 deadline = time.monotonic() + 90
                 while time.monotonic() < deadline and not (probe.stats is not None and len(probe.stats.workers) == n):
-                    if any(p.poll() is not None for p in procs.values()):
+                    if any(p.exited() for p in procs.values()):
                         raise RuntimeError(f"a pipeline service exited early; logs in {log_dir}")
                     time.sleep(0.1)
                 if probe.stats is None or len(probe.stats.workers) != n:
@@ -1388,7 +1385,7 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
                 # from now on: first-call costs of every process, fusion's first keypoints, the tracker's reference.
                 since, deadline = time.time_ns(), time.monotonic() + 60
                 while time.monotonic() < deadline and probe.newest_track_stamp() < since:
-                    if any(p.poll() is not None for p in procs.values()):
+                    if any(p.exited() for p in procs.values()):
                         raise RuntimeError(f"a pipeline service exited early; logs in {log_dir}")
                     probe.publish_set()
                     time.sleep(1.0 / camera_rate_hz)
@@ -1402,12 +1399,9 @@ def bench_pipeline(quick: bool = False, worker_counts=(1, 2), camera_rate_hz: fl
                     probe, procs, seconds, camera_rate_hz, tracker_inputs=tracker_inputs)
     finally:
         for p in procs.values():
-            p.send_signal(signal.SIGTERM)
+            p.signal(signal.SIGTERM)
         for p in procs.values():
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            p.stop()
         probe.close()
     return out
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -80,7 +81,8 @@ def services_root() -> Path:
     """The folder of the installed `services` package (found without importing it)."""
     spec = importlib.util.find_spec("services")
     if spec is None or not spec.submodule_search_locations:
-        raise RuntimeError("the services package is not installed: run `make install` (pip install -e .)")
+        raise RuntimeError("the services package is not installed: run `make venv` (or `pip install -e .` in your "
+                           "environment)")
     return Path(list(spec.submodule_search_locations)[0])
 
 
@@ -290,8 +292,8 @@ class Supervised:
     `max_backoff_s`, reset after `stable_s` of running)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, env: dict, max_backoff_s: float = 30.0,
-                 stable_s: float = 30.0):
-        self.name, self.argv, self.log_path, self.env = name, argv, log_path, env
+                 stable_s: float = 30.0, cwd: str | Path | None = None):
+        self.name, self.argv, self.log_path, self.env, self.cwd = name, argv, log_path, env, cwd
         self.max_backoff_s, self.stable_s = max_backoff_s, stable_s
         self.proc = None
         self.started_at = 0.0
@@ -309,7 +311,8 @@ class Supervised:
         log.write(f"\n==== {time.strftime('%Y-%m-%d %H:%M:%S')} start: {' '.join(self.argv)}\n".encode())
         log.flush()
         self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=self.env, start_new_session=True, preexec_fn=_die_with_parent)
+                                     env=self.env, cwd=self.cwd, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
         log.close()  # the child holds its own descriptor
         self.started_at = time.monotonic()
 
@@ -332,6 +335,23 @@ class Supervised:
         line = f"{self.name}: exited with status {code}; restarting in {self.backoff_s:.0f} s (log {self.log_path})"
         self.backoff_s = min(self.backoff_s * 2, self.max_backoff_s)
         return line
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def exited(self) -> bool:
+        """Started and ended since (without restarting it: that is `poll`'s)."""
+        return self.proc is not None and self.proc.poll() is not None
+
+    def stop(self, kill_after_s: float = 5.0) -> None:
+        """SIGTERM, then SIGKILL if it is still running after kill_after_s."""
+        import signal
+
+        self.signal(signal.SIGTERM)
+        if not self.wait(kill_after_s):
+            self.signal(signal.SIGKILL)
+            self.wait(2.0)
 
     def signal(self, sig) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -387,7 +407,7 @@ class Supervisor:
                 self.procs.append(Supervised(inst, argv, self.log_dir / f"{inst}.log", env))
         self.heartbeats: dict[str, object] = {}  # service → (arrival monotonic, Heartbeat)
         self.bus = None
-        self._lock = __import__("threading").Lock()
+        self._lock = threading.Lock()
 
     def overrides(self, proc: ProcessSpec) -> list[str]:
         """What every process of the deployment is told: the rig, how to reach the router."""

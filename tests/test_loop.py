@@ -841,3 +841,31 @@ processes:
     assert up.returncode == 0 and "stopped; logs:" in out, out
     for pid in children:
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+
+
+def test_a_supervised_process_runs_in_its_folder_and_stops_with_term_then_kill(tmp_path):
+    """The one launcher (`d3f up`'s, the benchmark's): the child runs in `cwd` with its output in its log;
+    `stop` ends a process that obeys SIGTERM at once and kills one that ignores it after `kill_after_s`."""
+    from shared.deployment import Supervised
+
+    obeys = Supervised("obeys", [sys.executable, "-c", "import os, time; print(os.getcwd(), flush=True); "
+                                 "time.sleep(60)"], tmp_path / "logs" / "obeys.log", dict(os.environ), cwd=tmp_path)
+    ignores = Supervised("ignores", [sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, "
+                                     "signal.SIG_IGN); print('ign' + 'oring', flush=True); time.sleep(60)"],
+                         tmp_path / "logs" / "ignores.log", dict(os.environ))
+    assert obeys.pid is None and not obeys.exited()
+    for p in (obeys, ignores):
+        p.start()
+    try:
+        assert wait_for(lambda: f"\n{tmp_path}\n" in obeys.log_path.read_text(), 20), obeys.log_path.read_text()
+        assert wait_for(lambda: "ignoring" in ignores.log_path.read_text(), 20)  # (the log's header has the code)
+        assert obeys.pid > 0 and not obeys.exited()
+        t0 = time.monotonic()
+        obeys.stop(kill_after_s=10.0)
+        assert obeys.exited() and obeys.proc.returncode == -15 and time.monotonic() - t0 < 5.0
+        ignores.stop(kill_after_s=0.5)
+        assert ignores.exited() and ignores.proc.returncode == -9
+    finally:
+        for p in (obeys, ignores):
+            if p.proc is not None and p.proc.poll() is None:
+                p.proc.kill()
