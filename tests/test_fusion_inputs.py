@@ -212,3 +212,46 @@ def test_an_image_larger_than_configured_is_refused_before_it_is_stored(service)
     s["hub"].publish(keys.rgbd(RIG, v.camera_id), big)
     assert wait_for(lambda: any("exceed max_image_pixels" in e.message and f"frame {seq}" in e.message
                                 for e in s["errors"]), 10), [e.message for e in s["errors"]]
+
+
+def test_the_filing_callbacks_refuse_each_part_above_the_limit_and_file_the_rest():
+    """fusion's and the tracker's one input path (shared/pipeline/inputs.py): frames, masks and feature grids
+    larger than max_image_pixels are reported on their own key and never held; the rest make a complete set;
+    a set given up is reported on the worker's key by next_frame_set."""
+    from shared.messages import FeatureMap
+    from shared.pipeline.frameset import FrameSetAssembler
+    from shared.pipeline.inputs import filing_callback, next_frame_set
+
+    reports = []
+    asm = FrameSetAssembler(["0"], ("rgbd", "masks", "features"), tolerance_ns=10)
+    on = {part: filing_callback(asm, part, 40 * 30, lambda k, t: reports.append((k, t)))
+          for part in ("rgbd", "masks", "features")}
+    with pytest.raises(ValueError, match="unknown frame-set part 'depth'"):
+        filing_callback(asm, "depth", 1, print)
+
+    def frame(stamp, h, w):
+        return RgbdFrame(rig="r", seq=stamp, stamp_ns=stamp, camera_id="0", color=np.zeros((h, w, 3), np.uint8),
+                         depth=np.ones((h, w), np.float32), intrinsics=np.eye(3), world_to_camera=np.eye(4))
+
+    def masks(stamp, h, w):
+        return InstanceMasks(rig="r", seq=stamp, stamp_ns=stamp, camera_id="0", frame_seq=stamp,
+                             label_map=np.zeros((h, w), np.int32), labels=[])
+
+    def feats(stamp, h, w):
+        return FeatureMap(rig="r", seq=stamp, stamp_ns=stamp, camera_id="0", frame_seq=stamp, backend="daisy",
+                          scale=1.0, feats=np.zeros((h, w, 4), np.float32))
+
+    on["rgbd"]("k/rgbd", frame(100, 41, 30))
+    on["masks"]("k/masks", masks(100, 30, 41))
+    on["features"]("k/features", feats(100, 31, 40))
+    assert [k for k, _ in reports] == ["k/rgbd", "k/masks", "k/features"]
+    assert reports[0][1] == "camera 0 frame 100: 41×30 = 1230 pixels exceed max_image_pixels=1200; refused"
+    assert reports[1][1].startswith("camera 0 masks 100: 30×41 = 1230 pixels exceed")
+    assert reports[2][1].startswith("camera 0 features 100: 31×40 = 1240 cells exceed")
+    assert next_frame_set(asm, lambda k, t: reports.append((k, t)), "k/all", timeout_s=0.01) is None
+    on["rgbd"]("k/rgbd", frame(200, 40, 30))  # at the limit: filed; its set never completes
+    for part, make in (("rgbd", frame), ("masks", masks), ("features", feats)):
+        on[part](f"k/{part}", make(300, 40, 30))
+    stamp, entry, _ = next_frame_set(asm, lambda k, t: reports.append((k, t)), "k/all", timeout_s=1.0)
+    assert stamp == 300 and set(entry) == {("0", "rgbd"), ("0", "masks"), ("0", "features")}
+    assert reports[3:] == [("k/all", "frame set captured at 200 ns incomplete: missing 0/features, 0/masks")]

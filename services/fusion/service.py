@@ -18,8 +18,9 @@ from shared.bus import Bus
 from shared.core.fusion import Cancelled
 from shared.messages import FeatureMap, InstanceMasks, RgbdFrame
 from shared.node import Node, service_main
-from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig, assembly_parts, keypoint_message, oversized
+from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig, assembly_parts, keypoint_message
 from shared.pipeline.frameset import FrameSetAssembler
+from shared.pipeline.inputs import filing_callback, next_frame_set
 
 log = logging.getLogger("d3f.fusion")
 
@@ -30,44 +31,22 @@ def run(cfg: FusionServiceConfig, stop: threading.Event, bus: Bus | None = None)
     fuser = FrameSetFuser(cfg)
     assembler = FrameSetAssembler(cfg.cameras, assembly_parts(cfg), tolerance_ns=int(cfg.set_tolerance_s * 1e9))
 
-    def on_rgbd(key, msg: RgbdFrame):
-        problem = oversized(cfg, f"camera {msg.camera_id} frame {msg.seq}", msg.color.shape)
-        if problem:
-            bus.report_error(key, problem)
-            return
-        assembler.add(msg.stamp_ns, msg.camera_id, "rgbd", msg)
+    def filing(part):  # oversized inputs are refused before they are held
+        return filing_callback(assembler, part, cfg.max_image_pixels, bus.report_error)
 
-    def on_masks(key, msg: InstanceMasks):
-        shape = msg.label_map.shape if msg.label_map is not None else msg.probs.shape[1:]
-        problem = oversized(cfg, f"camera {msg.camera_id} masks {msg.frame_seq}", shape)
-        if problem:
-            bus.report_error(key, problem)
-            return
-        assembler.add(msg.stamp_ns, msg.camera_id, "masks", msg)
-
-    def on_features(key, msg: FeatureMap):
-        problem = oversized(cfg, f"camera {msg.camera_id} features {msg.frame_seq}", msg.feats.shape)
-        if problem:
-            bus.report_error(key, problem)
-            return
-        # A feature map carries its frame's capture time, so it joins the frame set of that capture.
-        assembler.add(msg.stamp_ns, msg.camera_id, "features", msg)
-
-    node.subscribe(keys.all_rgbd(cfg.rig), on_rgbd, expected=RgbdFrame, input="rgbd",
+    node.subscribe(keys.all_rgbd(cfg.rig), filing("rgbd"), expected=RgbdFrame, input="rgbd",
                    stale_after_s=cfg.stale_after_s)
     if cfg.masks == "bus":
-        node.subscribe(keys.all_masks(cfg.rig), on_masks, expected=InstanceMasks, input="masks",
+        node.subscribe(keys.all_masks(cfg.rig), filing("masks"), expected=InstanceMasks, input="masks",
                        stale_after_s=cfg.stale_after_s)
     if cfg.features == "bus":
-        node.subscribe(keys.all_features(cfg.rig), on_features, expected=FeatureMap, input="features",
+        node.subscribe(keys.all_features(cfg.rig), filing("features"), expected=FeatureMap, input="features",
                        stale_after_s=cfg.stale_after_s)
     node.ready()
     done = seq = 0
     try:
         while not stop.is_set():
-            item = assembler.take_timed(timeout_s=0.2)
-            for gone in assembler.pop_incomplete():
-                bus.report_error(keys.all_rgbd(cfg.rig), gone.describe())
+            item = next_frame_set(assembler, bus.report_error, keys.all_rgbd(cfg.rig))
             if item is None:
                 continue
             stamp, entry, complete_ns = item

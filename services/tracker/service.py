@@ -18,6 +18,7 @@ from shared.bus import Bus
 from shared.messages import FeatureMap, KeypointSet, RgbdFrame
 from shared.node import Node, service_main
 from shared.pipeline.frameset import FrameSetAssembler
+from shared.pipeline.inputs import filing_callback, next_frame_set
 from shared.pipeline.tracker import TrackerServiceConfig, TrackerStage, check_keypoints
 
 log = logging.getLogger("d3f.tracker")
@@ -36,29 +37,15 @@ def run(cfg: TrackerServiceConfig, stop: threading.Event, bus: Bus | None = None
             return
         stage.offer_keypoints(msg)
 
-    def on_rgbd(key, msg: RgbdFrame):
-        pixels = msg.color.shape[0] * msg.color.shape[1]
-        if pixels > cfg.max_image_pixels:
-            node.bus.report_error(key, f"camera {msg.camera_id} frame {msg.seq}: {pixels} pixels exceed "
-                                       f"max_image_pixels={cfg.max_image_pixels}; refused")
-            return
-        assembler.add(msg.stamp_ns, msg.camera_id, "rgbd", msg)
-
-    def on_features(key, msg: FeatureMap):
-        cells = msg.feats.shape[0] * msg.feats.shape[1]
-        if cells > cfg.max_image_pixels:
-            node.bus.report_error(key, f"camera {msg.camera_id} features {msg.frame_seq}: {cells} cells exceed "
-                                       f"max_image_pixels={cfg.max_image_pixels}; refused")
-            return
-        # A feature map carries its frame's capture time, so it joins the frame set of that capture.
-        assembler.add(msg.stamp_ns, msg.camera_id, "features", msg)
+    def filing(part):  # oversized inputs are refused before they are held
+        return filing_callback(assembler, part, cfg.max_image_pixels, node.bus.report_error)
 
     node.subscribe(keys.keypoints(cfg.rig), on_keypoints, expected=KeypointSet, input="keypoints",
                    stale_after_s=max(cfg.stale_after_s, 10.0))  # fusion is the slowest stage
-    node.subscribe(keys.all_rgbd(cfg.rig), on_rgbd, expected=RgbdFrame, input="rgbd",
+    node.subscribe(keys.all_rgbd(cfg.rig), filing("rgbd"), expected=RgbdFrame, input="rgbd",
                    stale_after_s=cfg.stale_after_s)
     if cfg.features == "bus":
-        node.subscribe(keys.all_features(cfg.rig), on_features, expected=FeatureMap, input="features",
+        node.subscribe(keys.all_features(cfg.rig), filing("features"), expected=FeatureMap, input="features",
                        stale_after_s=cfg.stale_after_s)
 
     def lost():
@@ -74,9 +61,7 @@ def run(cfg: TrackerServiceConfig, stop: threading.Event, bus: Bus | None = None
     last_note = ""
     try:
         while not stop.is_set():
-            item = assembler.take_timed(timeout_s=0.2)
-            for gone in assembler.pop_incomplete():
-                node.bus.report_error(where, gone.describe())
+            item = next_frame_set(assembler, node.bus.report_error, where)
             if item is None:
                 continue
             stamp, entry, complete_ns = item

@@ -49,6 +49,7 @@ from shared.codec import decode
 from shared.config import BusConfig
 from shared.messages import FeatureMap, InstanceMasks, MessageError, PoolStats, RgbdFrame
 from shared.pipeline.extraction import BUSY, REFUSED, parse_timing
+from shared.pipeline.inputs import image_too_big
 
 log = logging.getLogger("d3f.dispatcher")
 
@@ -172,10 +173,10 @@ class Dispatcher:
         except MessageError as exc:
             self._reject(key, f"malformed message: {exc}")
             return
-        h, w = frame.color.shape[:2]
-        if h * w > self.cfg.max_image_pixels:
-            self._reject(key, f"camera {frame.camera_id} frame {frame.seq}: {h}×{w} = {h * w} pixels exceed "
-                              f"max_image_pixels={self.cfg.max_image_pixels}; refused")
+        problem = image_too_big(f"camera {frame.camera_id} frame {frame.seq}", frame.color.shape,
+                                self.cfg.max_image_pixels)
+        if problem:
+            self._reject(key, problem)
             return
         if self.cfg.cameras and frame.camera_id not in self.cfg.cameras:
             return

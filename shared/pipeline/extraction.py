@@ -29,6 +29,7 @@ from shared import keys
 from shared.codec import decode, encode
 from shared.config import BusConfig
 from shared.messages import FeatureMap, InstanceMasks, Message, MessageError, RgbdFrame
+from shared.pipeline.inputs import image_too_big
 
 log = logging.getLogger("d3f.extractor")
 
@@ -163,10 +164,10 @@ class Extractor:
             self.mask_backend = make_mask_backend(spec)
 
     def __call__(self, frame: RgbdFrame) -> list[Message]:
-        h, w = frame.color.shape[:2]
-        if h * w > self.cfg.max_image_pixels:
-            raise ValueError(f"camera {frame.camera_id} frame {frame.seq}: {h}×{w} = {h * w} pixels exceed "
-                             f"max_image_pixels={self.cfg.max_image_pixels}; refused")
+        problem = image_too_big(f"camera {frame.camera_id} frame {frame.seq}", frame.color.shape,
+                                self.cfg.max_image_pixels)
+        if problem:
+            raise ValueError(problem)
         res = self.backend.extract(np.asarray(frame.color))
         feats = np.ascontiguousarray(res.feats, dtype=self.cfg.feature_dtype)
         out: list[Message] = [FeatureMap(rig=frame.rig, seq=frame.seq, stamp_ns=frame.stamp_ns,

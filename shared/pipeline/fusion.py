@@ -87,15 +87,6 @@ def assembly_parts(cfg: FusionServiceConfig) -> tuple[str, ...]:
     return ("rgbd",) + (("masks",) if cfg.masks == "bus" else ()) + (("features",) if cfg.features == "bus" else ())
 
 
-def oversized(cfg: FusionServiceConfig, what: str, hw: tuple) -> str | None:
-    """Why an image of shape hw (H, W, ...) may not enter the service, or None."""
-    pixels = int(hw[0]) * int(hw[1])
-    if pixels > cfg.max_image_pixels:
-        return (f"{what}: {hw[0]}×{hw[1]} = {pixels} pixels exceed max_image_pixels={cfg.max_image_pixels}; "
-                f"refused")
-    return None
-
-
 @dataclasses.dataclass
 class FusedSet:
     """What one frame set gives: keypoints (instance k = 1..M), the name and producer id of each instance
