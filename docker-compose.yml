@@ -9,6 +9,9 @@
 # first start; bring your own with D3F_CERTS=/path/to/folder (README: "Deployment and security").
 # Clients wait for the router however long it takes (connect timeout -1) and reconnect when it restarts.
 
+# Every d3f service: its bus settings come from D3F_SET (`;`-separated --set items that each service applies
+# before its own command line's), its health check is `d3f health --self` (the heartbeat of the service this
+# container runs, read from its command line: name, --config, --set).
 x-d3f: &d3f
   image: d3fields:cpu
   build:
@@ -17,6 +20,13 @@ x-d3f: &d3f
   user: "${D3F_UID:-10001}"
   environment:
     MUJOCO_GL: egl
+    D3F_SET: "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5};bus.auth=tls;bus.tls_dir=/certs"
+  healthcheck: &health
+    test: ["CMD", "python", "-m", "shared.operations", "health", "--self"]
+    interval: 30s
+    timeout: 20s
+    start_period: 120s                     # model loading and the first frames
+    retries: 3
   volumes:
     - ./deploy:/app/deploy:ro              # the configs, mounted: edits apply on restart, no rebuild
     - ${D3F_CERTS:-certs}:/certs:ro
@@ -24,12 +34,6 @@ x-d3f: &d3f
     certs: {condition: service_completed_successfully}
     router: {condition: service_started}
   restart: unless-stopped
-
-x-health: &health
-  interval: 30s
-  timeout: 20s
-  start_period: 120s                       # model loading and the first frames
-  retries: 3
 
 x-d3f-cuda: &d3f-cuda
   <<: *d3f
@@ -77,32 +81,17 @@ services:
   # physics and rendering: stands in for the cameras and the arm hardware
   sim:
     <<: *d3f
-    command: ["d3f", "service", "sim", "--config", "deploy/services/sim.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "sim", "--config", "deploy/services/sim.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "sim", "--config", "deploy/services/sim.yaml"]
 
   # hands camera frames to the extraction pool, publishes each result once
   dispatcher:
     <<: *d3f
-    command: ["d3f", "service", "dispatcher", "--config", "deploy/services/dispatcher.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "dispatcher", "--config", "deploy/services/dispatcher.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "dispatcher", "--config", "deploy/services/dispatcher.yaml"]
 
   # a pool worker (CPU build): docker compose up --scale extractor=4
   extractor:
     <<: *d3f
-    command: ["d3f", "service", "extractor", "--config", "deploy/services/extractor.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "extractor", "--config", "deploy/services/extractor.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "extractor", "--config", "deploy/services/extractor.yaml"]
     volumes:
       - ./deploy:/app/deploy:ro
       - ${D3F_CERTS:-certs}:/certs:ro
@@ -112,51 +101,29 @@ services:
   fusion:
     <<: *d3f
     command: ["d3f", "service", "fusion", "--config", "deploy/services/fusion.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs", "--set", "features=bus"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "fusion", "--config", "deploy/services/fusion.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+              "--set", "features=bus"]
 
   # keypoint tracks
   tracker:
     <<: *d3f
     command: ["d3f", "service", "tracker", "--config", "deploy/services/tracker.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs", "--set", "features={type: daisy}"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "tracker", "--config", "deploy/services/tracker.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+              "--set", "features={type: daisy}"]
 
   # MPC; the only identity that may command the arm
   planner:
     <<: *d3f
     command: ["d3f", "service", "planner", "--config", "deploy/services/planner.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs", "--set", "features={type: daisy}"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "planner", "--config", "deploy/services/planner.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+              "--set", "features={type: daisy}"]
 
   # the safety layer in front of the (simulated) arm
   arm:
     <<: *d3f
-    command: ["d3f", "service", "arm", "--config", "deploy/services/arm.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "arm", "--config", "deploy/services/arm.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "arm", "--config", "deploy/services/arm.yaml"]
 
   # every sample to MCAP; answers time-range queries
   recorder:
     <<: *d3f
-    command: ["d3f", "service", "recorder", "--config", "deploy/services/recorder.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "recorder", "--config", "deploy/services/recorder.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "recorder", "--config", "deploy/services/recorder.yaml"]
     volumes:
       - ./deploy:/app/deploy:ro
       - ${D3F_CERTS:-certs}:/certs:ro
@@ -165,23 +132,14 @@ services:
   # rerun viewer feed (read only)
   viewer:
     <<: *d3f
-    command: ["d3f", "service", "viewer", "--config", "deploy/services/viewer.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "viewer", "--config", "deploy/services/viewer.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "viewer", "--config", "deploy/services/viewer.yaml"]
 
   # profile gpu: pool workers on the GPU (DINOv2 from the models volume); on a GPU host of its own:
   # D3F_CLIENT_CONFIG=client-remote-tls.json5 D3F_ROBOT_HOST=<robot address> docker compose --profile gpu up --no-deps extractor-gpu
   extractor-gpu:
     <<: *d3f-cuda
     command: ["d3f", "service", "extractor", "--config", "deploy/services/extractor.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs", "--set", "features={type: dinov2, weights: /models/dinov2, device: cuda, dtype: float16}"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "extractor", "--config", "deploy/services/extractor.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5}", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+              "--set", "features={type: dinov2, weights: /models/dinov2, device: cuda, dtype: float16}"]
     volumes:
       - ./deploy:/app/deploy:ro
       - ${D3F_CERTS:-certs}:/certs:ro
@@ -191,12 +149,10 @@ services:
   # profile robot: the cameras at the robot (set the real backend in deploy/services/camera.yaml)
   camera:
     <<: *d3f
-    command: ["d3f", "service", "camera", "--config", "deploy/services/camera.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "camera", "--config", "deploy/services/camera.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "camera", "--config", "deploy/services/camera.yaml"]
+    environment: &robot-env
+      MUJOCO_GL: egl
+      D3F_SET: "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5;bus.auth=tls;bus.tls_dir=/certs"
     profiles: [robot]
     network_mode: host                     # the arm's and the cameras' networks; the router on localhost:7447
     depends_on:
@@ -207,18 +163,13 @@ services:
   # environment of `docker compose` (D3F_KORTEX_USERNAME, D3F_KORTEX_PASSWORD), never from this file
   arm-kortex:
     <<: *d3f
-    command: ["d3f", "service", "arm", "--config", "deploy/services/arm-kortex.yaml",
-              "--set", "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
-    healthcheck:
-      <<: *health
-      test: ["CMD", "python", "-m", "shared.operations", "health", "arm", "--config", "deploy/services/arm-kortex.yaml",
-             "--set", "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5", "--set", "bus.auth=tls", "--set", "bus.tls_dir=/certs"]
+    command: ["d3f", "service", "arm", "--config", "deploy/services/arm-kortex.yaml"]
     profiles: [robot]
     network_mode: host                     # the arm's and the cameras' networks; the router on localhost:7447
     depends_on:
       certs: {condition: service_completed_successfully}
     environment:
-      MUJOCO_GL: egl
+      <<: *robot-env
       D3F_KORTEX_USERNAME: ${D3F_KORTEX_USERNAME:-}
       D3F_KORTEX_PASSWORD: ${D3F_KORTEX_PASSWORD:-}
 

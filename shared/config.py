@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -126,6 +127,17 @@ def _set_path(data: dict, dotted: str, value: str) -> None:
         if not isinstance(node, dict):
             raise ConfigError(f"override {dotted}: {p} is not a section")
     node[parts[-1]] = yaml.safe_load(value)
+
+
+SET_ENV = "D3F_SET"  # `key=value;key=value`: overrides every service of a deployment is given (docker-compose.yml)
+
+
+def env_overrides(environ: dict | None = None) -> list[str]:
+    """The overrides in the D3F_SET environment variable (`;`-separated `key.sub=value`), which a service applies
+    before its command line's --set (so those win): one place for what every process of a deployment is told,
+    such as its bus settings."""
+    text = (os.environ if environ is None else environ).get(SET_ENV, "")
+    return [item.strip() for item in text.split(";") if item.strip()]
 
 
 def load_data(path: str | Path | None = None, overrides: list[str] | None = None,

@@ -15,7 +15,7 @@ import time
 
 from shared import keys
 from shared.bus import Bus
-from shared.config import BusConfig, load
+from shared.config import BusConfig, env_overrides, load
 from shared.messages import Heartbeat
 from shared.pipeline.frameset import camera_messages
 
@@ -287,9 +287,10 @@ def service_main(name: str, config_cls, run, argv: list[str] | None = None,
     """
     p = argparse.ArgumentParser(prog=f"d3f service {name}")
     p.add_argument("--config", default=None, help="YAML file under deploy/")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one config value")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value (after those of the D3F_SET environment variable)")
     args = p.parse_args(argv)
-    cfg = load(config_cls, args.config, args.set)
+    cfg = load(config_cls, args.config, env_overrides() + args.set)
     threads = thread_budget(int(getattr(cfg, "threads", 1)))
     log.info("%s: %s", name, f"{threads} numeric thread(s)" if threads else "numeric threads: library defaults")
     stop = stop_on_signals()

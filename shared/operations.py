@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from shared import acl, keys, security
-from shared.config import BusConfig, from_dict, load_data
+from shared.config import BusConfig, env_overrides, from_dict, load_data
 from shared.files import write_text
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,11 @@ def add_commands(sub) -> None:
                        ("estop", "engage the arm's e-stop over the bus (open to every identity)")):
         p = sub.add_parser(name, help=text)
         if name == "health":
-            p.add_argument("service", help="service name (its heartbeat key and, by default, its identity)")
+            p.add_argument("service", nargs="?", default=None,
+                           help="service name (its heartbeat key and, by default, its identity)")
+            p.add_argument("--self", action="store_true", dest="of_self",
+                           help="the service this container (or host) runs: its name, --config and --set are "
+                                "read from the `d3f service` process's command line (a compose health check)")
             p.add_argument("--accept", default=",".join(HEALTH_OK), help="statuses that count as healthy")
         else:
             p.add_argument("--arm-id", default="gen3")
@@ -134,9 +138,15 @@ def _zenoh_config(args) -> int:
 
 
 # -- bus clients ----------------------------------------------------------------------------------------------
+def _is_rig_or_bus(item: str) -> bool:
+    return item.split("=", 1)[0].strip().split(".")[0] in ("rig", "bus")
+
+
 def bus_from(config: str | None, overrides: list[str], rig: str | None) -> tuple[str, BusConfig]:
-    """(rig, BusConfig) from a service's YAML (only its `rig` and `bus` sections) and `--set` overrides."""
-    data = load_data(config, overrides, sections=("rig", "bus"))
+    """(rig, BusConfig) from a service's YAML (only its `rig` and `bus` sections), the rig and bus overrides of
+    D3F_SET (the rest of it is for the services themselves), then `--set` overrides."""
+    env = [item for item in env_overrides() if _is_rig_or_bus(item)]
+    data = load_data(config, env + list(overrides), sections=("rig", "bus"))
     bus = from_dict(BusConfig, data.get("bus") or {}, "bus")
     return rig or str(data.get("rig", "default")), bus
 
@@ -192,7 +202,47 @@ def check_health(service: str, rig: str, bus: BusConfig, timeout_s: float = 10.0
     return False, f"{service}: no heartbeat on {keys.heartbeat(rig, service)} within {timeout_s:.1f} s"
 
 
+def service_command(argv: list[str]) -> tuple[str, str | None, list[str]] | None:
+    """(service name, --config, the --set values) of a `d3f service NAME …` (or `python -m shared.cli service
+    NAME …`) command line; None for any other."""
+    for i, arg in enumerate(argv[:-1]):
+        if arg == "service" and i > 0 and (argv[i - 1].endswith("d3f") or argv[i - 1] == "shared.cli"):
+            rest = argv[i + 2:]
+            config = next((rest[j + 1] for j, a in enumerate(rest[:-1]) if a == "--config"), None)
+            return argv[i + 1], config, [rest[j + 1] for j, a in enumerate(rest[:-1]) if a == "--set"]
+    return None
+
+
+def own_service(proc: str | Path = "/proc") -> tuple[str, str | None, list[str]]:
+    """`service_command` of the `d3f service` process on this host (in a container: the container's), the
+    oldest when there are several. Raises ValueError when there is none."""
+    found = []
+    for entry in Path(proc).iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        cmd = service_command([a for a in argv if a])
+        if cmd is not None:
+            found.append((int(entry.name), cmd))
+    if not found:
+        raise ValueError(f"no `d3f service` process found under {proc}")
+    return min(found)[1]
+
+
 def _health(args) -> int:
+    if args.of_self:
+        try:
+            args.service, args.config, sets = own_service()
+        except ValueError as exc:
+            print(f"d3f health --self: {exc}", file=sys.stderr)
+            return 1
+        args.set = [item for item in sets if _is_rig_or_bus(item)] + list(args.set)
+    elif not args.service:
+        print("d3f health: name the service, or --self for the one this host runs", file=sys.stderr)
+        return 2
     rig, bus = bus_from(args.config, args.set, args.rig)
     accept = tuple(s.strip() for s in args.accept.split(",") if s.strip())
     try:

@@ -96,7 +96,7 @@ def test_profiles_gpu_and_robot(compose):
     assert sorted(robot) == ["arm-kortex", "camera"]
     for name in robot:
         assert services[name]["network_mode"] == "host", name
-        assert "client-host-tls.json5" in " ".join(services[name]["command"]), name
+        assert "bus.zenoh_config_file=deploy/zenoh/client-host-tls.json5" in services[name]["environment"]["D3F_SET"]
     raw = yaml.safe_load(COMPOSE.read_text())["services"]["arm-kortex"]["environment"]
     for var in ("D3F_KORTEX_USERNAME", "D3F_KORTEX_PASSWORD"):
         assert raw[var] == "${%s:-}" % var  # passed through from the caller's environment, no value here
@@ -117,7 +117,10 @@ def _service_ids(compose_text=None):
 @pytest.mark.parametrize("name", _service_ids())
 def test_every_service_is_a_d3f_entry_point_whose_config_loads(compose, name, monkeypatch):
     """The command parses as `d3f`, names a service of this checkout, and its config file exists and loads
-    with the command's overrides; the health check runs `d3f health` (the same parser) on the same bus."""
+    with the container's D3F_SET and the command's overrides; the health check, `health --self` (the same
+    parser as `d3f health`), finds that command and reads the same bus."""
+    from shared.config import env_overrides
+
     monkeypatch.chdir(ROOT)  # the image's working directory holds deploy/ as the repository root does
     svc = compose["services"][name]
     cmd = svc["command"]
@@ -128,17 +131,21 @@ def test_every_service_is_a_d3f_entry_point_whose_config_loads(compose, name, mo
     if args.command == "certs":
         return
     health = svc["healthcheck"]["test"]
-    assert health[:4] == ["CMD", "python", "-m", "shared.operations"]
-    hargs = operations.parse(health[4:])
+    assert health == ["CMD", "python", "-m", "shared.operations", "health", "--self"]
     assert build_parser().parse_args(health[4:]).command == "health"  # what `d3f health` accepts, too
     assert args.command == "service"
     sub = args.args
     config = sub[sub.index("--config") + 1]
     assert (ROOT / config).is_file(), f"{name}: {config} does not exist"
-    cfg = load(found[args.name].config_class(), ROOT / config, _sets(sub))
+    env = {k: str(v) for k, v in svc["environment"].items()}
+    cfg = load(found[args.name].config_class(), ROOT / config, env_overrides(env) + _sets(sub))
     assert cfg.bus.auth == "tls" and cfg.bus.zenoh_config_file.startswith("deploy/zenoh/client-")
-    assert hargs.service == args.name and hargs.config == config
-    rig, bus = operations.bus_from(hargs.config, hargs.set, hargs.rig)
+    assert cfg.bus.tls_dir == "/certs"
+    service, hconfig, hsets = operations.service_command(cmd)
+    assert (service, hconfig) == (args.name, config) and hsets == _sets(sub)
+    monkeypatch.setenv("D3F_SET", env["D3F_SET"])
+    rig, bus = operations.bus_from(hconfig, [s for s in hsets if s.split("=")[0].split(".")[0] in ("rig", "bus")],
+                                   None)
     assert bus == cfg.bus and rig == cfg.rig
 
 

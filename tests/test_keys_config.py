@@ -60,3 +60,31 @@ def test_a_command_reading_part_of_a_service_config_keeps_only_those_sections(tm
     assert bus_from(str(cfg), [], "other")[0] == "other"  # --rig wins over the file
     with pytest.raises(ConfigError, match="does not exist"):
         bus_from(str(tmp_path / "absent.yaml"), [], None)
+
+
+def test_the_health_check_of_a_container_finds_its_service_command(tmp_path, monkeypatch):
+    """`d3f health --self` reads the `d3f service` command line of the process it shares a container with:
+    the oldest such process under /proc; `python -m shared.cli service` counts, other programs do not. Its
+    bus comes from D3F_SET's rig and bus items (the others are for the service)."""
+    from shared.config import env_overrides
+    from shared.operations import bus_from, own_service, service_command
+
+    def proc(pid, *argv):
+        (tmp_path / str(pid)).mkdir()
+        (tmp_path / str(pid) / "cmdline").write_bytes(b"\0".join(a.encode() for a in argv) + b"\0")
+
+    proc(7, "/usr/local/bin/d3f", "service", "fusion", "--config", "deploy/services/fusion.yaml",
+         "--set", "features=bus", "--set", "bus.mode=peer")
+    proc(3, "python", "-m", "shared.operations", "health", "--self")
+    proc(12, "/usr/bin/python", "-m", "shared.cli", "service", "tracker")
+    (tmp_path / "self").mkdir()
+    assert own_service(tmp_path) == ("fusion", "deploy/services/fusion.yaml", ["features=bus", "bus.mode=peer"])
+    assert service_command(["python", "-m", "shared.cli", "service", "tracker"]) == ("tracker", None, [])
+    assert service_command(["grep", "service", "fusion"]) is None
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no `d3f service` process found under"):
+        own_service(empty)
+    assert env_overrides({"D3F_SET": " bus.auth=tls ;; rig=lab;"}) == ["bus.auth=tls", "rig=lab"]
+    monkeypatch.setenv("D3F_SET", "rig=lab;bus.mode=peer;features=bus")
+    assert bus_from(None, [], None)[0] == "lab" and bus_from(None, ["rig=other"], None)[0] == "other"

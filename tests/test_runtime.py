@@ -46,12 +46,14 @@ sys.exit(service_main("probe", ProbeConfig, run, sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("sets, torch_threads", [([], 1), (["threads=2"], 2)])
-def test_a_service_takes_its_thread_budget_from_its_config(sets, torch_threads):
+@pytest.mark.parametrize("sets, env_set, torch_threads", [([], "", 1), (["threads=2"], "", 2), ([], "threads=2", 2),
+                                                          (["threads=1"], "threads=3; threads=2", 1)])
+def test_a_service_takes_its_thread_budget_from_its_config(sets, env_set, torch_threads):
     """`service_main` applies `threads` before the work starts, in the thread that does it, whatever the
-    environment says (here OMP_NUM_THREADS is unset: torch alone would use one thread per core)."""
+    environment says (here OMP_NUM_THREADS is unset: torch alone would use one thread per core). D3F_SET's
+    overrides come before the command line's, which win."""
     args = [a for s in sets for a in ("--set", s)]
-    out = _run(_BUDGET_PROBE.replace("sys.argv[1:]", repr(args)))
+    out = _run(_BUDGET_PROBE.replace("sys.argv[1:]", repr(args)), env={"D3F_SET": env_set})
     assert out.returncode == 0, out.stderr
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("worker"))
     _, torch_n, cv_n, env_n = line.split()
