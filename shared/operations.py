@@ -20,13 +20,13 @@ from shared.files import write_text
 
 log = logging.getLogger(__name__)
 
-COMMANDS = ("certs", "zenoh-config", "health", "estop", "bus-bench")
 ROUTER_FILES = {"tls": "router-tls.json5", "usrpwd": "router-usrpwd.json5"}
 HEALTH_OK = ("ok", "degraded")
 
 
-def add_commands(sub) -> None:
-    """Add this module's subcommands to the `d3f` parser."""
+def register(sub) -> None:
+    """Add this module's subcommands to `sub` (the `d3f` parser's, or `python -m shared.operations`'s), each with
+    its handler."""
     p = sub.add_parser("certs", help="make a test CA and a certificate (and password) per service identity")
     p.add_argument("--out", required=True, help="folder for ca.pem, <identity>.pem, <identity>-key.pem (0600)")
     p.add_argument("--services", default=",".join(acl.POLICY),
@@ -73,10 +73,13 @@ def add_commands(sub) -> None:
     p.add_argument("--connect", default="", metavar="HOST:PORT", help="measure through the routers of --listen")
     p.add_argument("--certs", default="", metavar="DIR", help="certificates of both sides (--listen makes them)")
 
+    for name, handler in (("certs", _certs), ("zenoh-config", _zenoh_config), ("health", _health),
+                          ("estop", _estop), ("bus-bench", _bus_bench)):
+        sub.choices[name].set_defaults(handler=handler)
+
 
 def run(args) -> int:
-    return {"certs": _certs, "zenoh-config": _zenoh_config, "health": _health, "estop": _estop,
-            "bus-bench": _bus_bench}[args.command](args)
+    return args.handler(args)
 
 
 # -- credentials --------------------------------------------------------------------------------------------
@@ -458,7 +461,7 @@ def _bus_bench(args) -> int:
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     """These commands alone: the namespace `run` takes."""
     p = argparse.ArgumentParser(prog="d3f")
-    add_commands(p.add_subparsers(dest="command", required=True))
+    register(p.add_subparsers(dest="command", required=True))
     return p.parse_args(argv)
 
 
