@@ -329,7 +329,7 @@ def screenshot(rrd: str | Path, png: str | Path, settle_s: float = 8.0) -> Path:
 
 
 @dataclasses.dataclass
-class ViewerConfig:
+class ViewerServiceConfig:
     """url: a rerun viewer to stream to (e.g. rerun+http://127.0.0.1:9876/proxy); else rrd: a file to write.
     foxglove: serve Foxglove's WebSocket protocol on foxglove_host:foxglove_port instead of rerun (read-only;
     loopback unless the host is set otherwise). capacity: samples waiting for the logging thread (older ones

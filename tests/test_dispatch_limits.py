@@ -16,7 +16,7 @@ from shared import keys
 from shared.bus import Bus
 from shared.codec import decode
 from shared.messages import ErrorReport, PoolStats, RgbdFrame
-from shared.pipeline.dispatch import Dispatcher, DispatcherConfig
+from shared.pipeline.dispatch import Dispatcher, DispatcherServiceConfig
 from tests.conftest import wait_for
 from tests.test_loop import Hub
 
@@ -68,7 +68,7 @@ def pool():
     def make(how: str, **cfg):
         hub = Hub(RIG)
         stats = hub.record(keys.pool_stats(RIG, POOL), PoolStats)
-        dcfg = DispatcherConfig(rig=RIG, pool=POOL, stats_period_s=0.2, bus=hub.peer(), **cfg)
+        dcfg = DispatcherServiceConfig(rig=RIG, pool=POOL, stats_period_s=0.2, bus=hub.peer(), **cfg)
         dbus, wbus = Bus(dcfg.bus, RIG, "dispatcher"), Bus(hub.peer(), RIG, "extractor")
         dispatcher = Dispatcher(dcfg, dbus)
         worker = NeverCompletes(wbus, how)

@@ -161,7 +161,7 @@ def test_tracker_from_bus_features_equals_local_features(synth_scene, synth_keyp
     from shared.core.fusion import DescriptorField
     from shared.messages import FeatureMap
     from shared.perception.features import DaisyFeatures
-    from shared.pipeline.extraction import Extractor, ExtractorConfig
+    from shared.pipeline.extraction import Extractor, ExtractorServiceConfig
     from shared.pipeline.tracker import TrackerServiceConfig, TrackerStage
 
     scene, views, segs = synth_scene
@@ -172,7 +172,7 @@ def test_tracker_from_bus_features_equals_local_features(synth_scene, synth_keyp
     t0 = 100 * SEC
     ks = _restamp(synth_keypoints, t0, "t")
     ks = dataclasses.replace(ks, feats=ref.evaluate(torch.as_tensor(ks.points), layers=["feats"]).layers["feats"].numpy())
-    ex = Extractor(ExtractorConfig(features=spec, feature_dtype="float32"))
+    ex = Extractor(ExtractorServiceConfig(features=spec, feature_dtype="float32"))
 
     def with_maps(frames):
         out = dict(frames)

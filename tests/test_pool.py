@@ -24,8 +24,8 @@ from shared.messages import ErrorReport, FeatureMap, InstanceMasks, PoolStats, R
 from shared.perception.features import DaisyFeatures
 from shared.perception.masks import ImageMaskBackend
 from shared.perception.views import MaskResult
-from shared.pipeline.dispatch import Dispatcher, DispatcherConfig
-from shared.pipeline.extraction import PER_VIEW, ExtractionWorker, Extractor, ExtractorConfig
+from shared.pipeline.dispatch import Dispatcher, DispatcherServiceConfig
+from shared.pipeline.extraction import PER_VIEW, ExtractionWorker, Extractor, ExtractorServiceConfig
 from tests.conftest import free_port, wait_for, wait_subscribed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,7 +72,7 @@ class Pool:
         self.hub.subscribe(keys.pool_stats(RIG, "features"), lambda k, m: self.stats.append(m), expected=PoolStats)
         self.buses: list[Bus] = []
         self.workers: dict[str, ExtractionWorker] = {}
-        cfg = DispatcherConfig(rig=RIG, bus=self.peer(), stats_period_s=0.2, **dispatcher_kw)
+        cfg = DispatcherServiceConfig(rig=RIG, bus=self.peer(), stats_period_s=0.2, **dispatcher_kw)
         self.dispatcher = Dispatcher(cfg, self._bus("dispatcher"))
 
     def peer(self) -> BusConfig:
@@ -84,7 +84,7 @@ class Pool:
         return bus
 
     def add_worker(self, wid: str, backend) -> ExtractionWorker:
-        cfg = ExtractorConfig(rig=RIG, worker_id=wid)
+        cfg = ExtractorServiceConfig(rig=RIG, worker_id=wid)
         w = ExtractionWorker(cfg, self._bus("extractor"), Extractor(cfg, backend))
         self.workers[wid] = w
         assert wait_for(lambda: wid in self.dispatcher.workers(), 10), f"worker {wid} not seen by the dispatcher"
@@ -131,7 +131,7 @@ WORKER_SCRIPT = textwrap.dedent("""
     from shared.bus import Bus
     from shared.config import BusConfig
     from shared.perception.features import DaisyFeatures
-    from shared.pipeline.extraction import PER_VIEW, ExtractionWorker, Extractor, ExtractorConfig
+    from shared.pipeline.extraction import PER_VIEW, ExtractionWorker, Extractor, ExtractorServiceConfig
 
     class Slow(DaisyFeatures):
         def extract(self, rgb):
@@ -139,7 +139,7 @@ WORKER_SCRIPT = textwrap.dedent("""
             return super().extract(rgb)
 
     port = int(sys.argv[1])
-    cfg = ExtractorConfig(rig="pool", worker_id="doomed")
+    cfg = ExtractorServiceConfig(rig="pool", worker_id="doomed")
     bus = Bus(BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]), "pool", "extractor")
     worker = ExtractionWorker(cfg, bus, Extractor(cfg, Slow(stride=8, radius=12.0)))
     print("ready", flush=True)
@@ -305,7 +305,7 @@ def test_results_not_matching_the_job_are_refused(pool_factory):
             return out
 
     pool = pool_factory()
-    cfg = ExtractorConfig(rig=RIG, worker_id="wrong")
+    cfg = ExtractorServiceConfig(rig=RIG, worker_id="wrong")
     pool.workers["wrong"] = ExtractionWorker(cfg, pool._bus("extractor"), Wrong(cfg, SlowDaisy()))
     assert wait_for(lambda: "wrong" in pool.dispatcher.workers(), 10)
     pool.publish(frame("0", 1))
@@ -329,7 +329,7 @@ def test_workers_with_a_mask_backend_publish_masks_once(pool_factory):
     masks = []
     pool.hub.subscribe(keys.all_masks(RIG), lambda k, m: masks.append(m), expected=InstanceMasks)
     time.sleep(0.2)
-    cfg = ExtractorConfig(rig=RIG, worker_id="m", queries=["thing"])
+    cfg = ExtractorServiceConfig(rig=RIG, worker_id="m", queries=["thing"])
     pool.workers["m"] = ExtractionWorker(cfg, pool._bus("extractor"), Extractor(cfg, SlowDaisy(), BrightMasks()))
     assert wait_for(lambda: "m" in pool.dispatcher.workers(), 10)
     f = frame("0", 1)
@@ -342,7 +342,7 @@ def test_workers_with_a_mask_backend_publish_masks_once(pool_factory):
     grey = f.color.astype(np.float32).mean(2)
     np.testing.assert_array_equal(m.label_map, (grey > grey.mean()).astype(np.int32))
     # A worker without masks in this pool: reported as misconfigured, not re-sent round the pool.
-    cfg2 = ExtractorConfig(rig=RIG, worker_id="plain")
+    cfg2 = ExtractorServiceConfig(rig=RIG, worker_id="plain")
     pool.workers["m"].close()
     pool.workers["plain"] = ExtractionWorker(cfg2, pool._bus("extractor"), Extractor(cfg2, SlowDaisy()))
     assert wait_for(lambda: pool.dispatcher.workers() == ["plain"], 10)
@@ -354,24 +354,25 @@ def test_workers_with_a_mask_backend_publish_masks_once(pool_factory):
 def test_extractor_config_accepts_dinov2_for_gpus_and_says_what_is_missing(tmp_path):
     import torch
 
-    cfg = load(ExtractorConfig, REPO / "deploy/services/extractor.yaml",
+    cfg = load(ExtractorServiceConfig, REPO / "deploy/services/extractor.yaml",
                ["features={type: dinov2, weights: /nonexistent/dinov2, device: cuda, dtype: float16}"])
     assert cfg.features == {"type": "dinov2", "weights": "/nonexistent/dinov2", "device": "cuda", "dtype": "float16"}
     if not torch.cuda.is_available():
         with pytest.raises(RuntimeError, match="no CUDA device"):
             Extractor(cfg)
     with pytest.raises(FileNotFoundError, match="weights"):
-        Extractor(load(ExtractorConfig, None, ["features={type: dinov2, device: cpu}"]))
+        Extractor(load(ExtractorServiceConfig, None, ["features={type: dinov2, device: cpu}"]))
     with pytest.raises(ValueError, match="unknown parameters"):
-        load(ExtractorConfig, None, ["features={type: dinov2, weight: /x}"])
+        load(ExtractorServiceConfig, None, ["features={type: dinov2, weight: /x}"])
     with pytest.raises(ValueError, match="dtype"):
-        load(ExtractorConfig, None, ["features={type: dinov2, dtype: int8}"])
+        load(ExtractorServiceConfig, None, ["features={type: dinov2, dtype: int8}"])
     with pytest.raises(ValueError, match="unknown"):
-        load(ExtractorConfig, None, ["features={type: resnet}"])
-    assert load(ExtractorConfig, None, ["masks={type: grounded-sam, grounding_dino: /g, sam: /s}"]).masks["sam"] == "/s"
+        load(ExtractorServiceConfig, None, ["features={type: resnet}"])
+    sam = load(ExtractorServiceConfig, None, ["masks={type: grounded-sam, grounding_dino: /g, sam: /s}"]).masks["sam"]
+    assert sam == "/s"
     with pytest.raises(ValueError, match="needs every view"):
-        load(ExtractorConfig, None, ["masks={type: geometry}"])
-    d = load(DispatcherConfig, REPO / "deploy/services/dispatcher.yaml")
+        load(ExtractorServiceConfig, None, ["masks={type: geometry}"])
+    d = load(DispatcherServiceConfig, REPO / "deploy/services/dispatcher.yaml")
     assert d.max_pending_per_camera == 1 and d.results == ["features"]
 
 
@@ -387,7 +388,7 @@ def test_fusion_from_bus_features_equals_local_features(synth_scene):
 
     scene, views, segs = synth_scene
     entry = {}
-    ex = Extractor(ExtractorConfig(features={"type": "daisy", "stride": 8}))
+    ex = Extractor(ExtractorServiceConfig(features={"type": "daisy", "stride": 8}))
     from shared.messages import InstanceMasks
     for v, seg in zip(views, segs):
         f = RgbdFrame(rig=RIG, seq=1, stamp_ns=5, camera_id=v.camera_id, color=v.color, depth=v.depth_m,
@@ -460,9 +461,11 @@ def test_services_from_deploy_configs_camera_to_keypoints_with_pool_features(tmp
     common = [f"rig={RIG}", f"bus.connect=[tcp/127.0.0.1:{port}]"]
     stop = threading.Event()
     threads = [
-        (run_dispatcher, load(DispatcherConfig, REPO / "deploy/services/dispatcher.yaml", common)),
-        (run_extractor, load(ExtractorConfig, REPO / "deploy/services/extractor.yaml", common + ["worker_id=e1"])),
-        (run_extractor, load(ExtractorConfig, REPO / "deploy/services/extractor.yaml", common + ["worker_id=e2"])),
+        (run_dispatcher, load(DispatcherServiceConfig, REPO / "deploy/services/dispatcher.yaml", common)),
+        (run_extractor, load(ExtractorServiceConfig, REPO / "deploy/services/extractor.yaml",
+                             common + ["worker_id=e1"])),
+        (run_extractor, load(ExtractorServiceConfig, REPO / "deploy/services/extractor.yaml",
+                             common + ["worker_id=e2"])),
         (run_fusion, load(FusionServiceConfig, REPO / "deploy/services/fusion.yaml",
                           common + ["features=bus", "per_instance=20", "max_sets=1"])),
     ]
@@ -501,7 +504,7 @@ def test_dispatcher_service_heartbeat_says_what_is_missing():
     peer = BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"])
     stop = threading.Event()
     out = {}
-    t = threading.Thread(target=lambda: out.update(run_dispatcher(DispatcherConfig(rig=RIG, bus=peer), stop)),
+    t = threading.Thread(target=lambda: out.update(run_dispatcher(DispatcherServiceConfig(rig=RIG, bus=peer), stop)),
                          daemon=True)
     t.start()
     worker_bus = None
@@ -509,7 +512,7 @@ def test_dispatcher_service_heartbeat_says_what_is_missing():
         assert wait_for(lambda: any("no live workers" in b.detail for b in beats), 10), [b.detail for b in beats]
         assert beats[-1].status == "degraded"
         worker_bus = Bus(peer, RIG, "extractor")
-        cfg = ExtractorConfig(rig=RIG, worker_id="w")
+        cfg = ExtractorServiceConfig(rig=RIG, worker_id="w")
         worker = ExtractionWorker(cfg, worker_bus, Extractor(cfg, SlowDaisy()))
         n = len(beats)
         seq = 0

@@ -390,10 +390,10 @@ def test_recorder_service_reports_a_full_quota_and_keeps_answering(tmp_path, hub
     from services.recorder.service import run
     from shared.config import load
     from shared.messages import ErrorReport
-    from shared.recording.stage import RecorderConfig
+    from shared.recording.stage import RecorderServiceConfig
 
     hub_bus, peer = hub
-    cfg = load(RecorderConfig, REPO / "deploy/services/recorder.yaml",
+    cfg = load(RecorderServiceConfig, REPO / "deploy/services/recorder.yaml",
                [f"rig={RIG}", f"out={tmp_path / 'q.mcap'}", "writer.max_total_bytes=20000", "writer.fsync=false", "writer.compression=none",
                 "writer.flush_period_s=0.1"])
     cfg.bus = peer

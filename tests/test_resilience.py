@@ -97,12 +97,12 @@ class Rig:
                                                            0.0, 0.15], bus=self.hub.peer())
 
     def _cfg_dispatcher(self):
-        from shared.pipeline.dispatch import DispatcherConfig
-        return DispatcherConfig(rig=self.rig, job_timeout_s=5.0, max_pending_per_camera=4, bus=self.hub.peer())
+        from shared.pipeline.dispatch import DispatcherServiceConfig
+        return DispatcherServiceConfig(rig=self.rig, job_timeout_s=5.0, max_pending_per_camera=4, bus=self.hub.peer())
 
     def _cfg_extractor(self):
-        from shared.pipeline.extraction import ExtractorConfig
-        return ExtractorConfig(rig=self.rig, worker_id="w1", features={"type": "daisy", "stride": 8},
+        from shared.pipeline.extraction import ExtractorServiceConfig
+        return ExtractorServiceConfig(rig=self.rig, worker_id="w1", features={"type": "daisy", "stride": 8},
                                bus=self.hub.peer())
 
     def _cfg_arm(self):
@@ -186,11 +186,11 @@ class Rig:
         assert wait_for(lambda: any(s.state == "waiting" for s in statuses), 10), self.hub.errors_from("planner")
 
     def _good_fusion(self):
-        from shared.pipeline.extraction import Extractor, ExtractorConfig
+        from shared.pipeline.extraction import Extractor, ExtractorServiceConfig
 
         scene, views, segs = self.scene
         sets = self.hub.record(keys.keypoints(self.rig), KeypointSet)
-        ex = Extractor(ExtractorConfig(features={"type": "daisy", "stride": 8}))
+        ex = Extractor(ExtractorServiceConfig(features={"type": "daisy", "stride": 8}))
         stamp = time.time_ns()
         for v, seg in zip(views, segs):
             publish_frame(Lossless(self.hub.bus), self.rig, 3, stamp, v.camera_id, v.color, v.depth_m,

@@ -101,14 +101,14 @@ def test_view_recording_writes_an_rrd_with_every_kind(tmp_path):
 
 def test_live_viewer_service_logs_bus_traffic(tmp_path):
     from services.viewer.service import run
-    from shared.viewer import ViewerConfig
+    from shared.viewer import ViewerServiceConfig
     from shared.bus import Bus
     from shared.config import BusConfig
     from tests.conftest import free_port, wait_for, wait_subscribed
 
     port = free_port()
     hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "hub")
-    cfg = ViewerConfig(rig=RIG, rrd=str(tmp_path / "live.rrd"),
+    cfg = ViewerServiceConfig(rig=RIG, rrd=str(tmp_path / "live.rrd"),
                        bus=BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]))
     stop = threading.Event()
     done = []

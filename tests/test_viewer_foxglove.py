@@ -289,13 +289,13 @@ def test_the_live_foxglove_view_serves_the_bus_read_only_on_loopback(tmp_path):
     from services.viewer.service import run
     from shared.bus import Bus
     from shared.config import BusConfig
-    from shared.viewer import ViewerConfig
+    from shared.viewer import ViewerServiceConfig
     from tests.conftest import free_port, wait_for, wait_subscribed
     from tests.test_viewer import RIG, messages
 
     port, ws_port = free_port(), free_port()
     hub = Bus(BusConfig(listen=[f"tcp/127.0.0.1:{port}"]), RIG, "hub")
-    cfg = ViewerConfig(rig=RIG, foxglove=True, foxglove_port=ws_port, rrd="",
+    cfg = ViewerServiceConfig(rig=RIG, foxglove=True, foxglove_port=ws_port, rrd="",
                        bus=BusConfig(listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]))
     stop = threading.Event()
     done = []

@@ -1,7 +1,7 @@
 # The extraction pool's dispatcher: camera frames in, each to one live worker, results out once.
 name: dispatcher
 entry: services.dispatcher.service:main
-config: shared.pipeline.dispatch:DispatcherConfig
+config: shared.pipeline.dispatch:DispatcherServiceConfig
 inputs:
   rgbd: {key: "d3f/{rig}/camera/*/rgbd", type: RgbdFrame}
   workers: {key: "d3f/{rig}/workers/{pool}/*", kind: liveliness, when: "the pool's workers joining and leaving"}

@@ -8,12 +8,12 @@ import logging
 import threading
 
 from shared.node import Node, service_main
-from shared.pipeline.dispatch import Dispatcher, DispatcherConfig
+from shared.pipeline.dispatch import Dispatcher, DispatcherServiceConfig
 
 log = logging.getLogger("d3f.dispatcher")
 
 
-def run(cfg: DispatcherConfig, stop: threading.Event, bus=None) -> dict:
+def run(cfg: DispatcherServiceConfig, stop: threading.Event, bus=None) -> dict:
     """Dispatch until `stop`; returns the final counters."""
     node = Node("dispatcher", cfg.rig, cfg.bus, bus=bus)
     dispatcher = None
@@ -30,4 +30,4 @@ def run(cfg: DispatcherConfig, stop: threading.Event, bus=None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main("dispatcher", DispatcherConfig, run, argv)
+    return service_main("dispatcher", DispatcherServiceConfig, run, argv)

@@ -2,7 +2,7 @@
 # with their feature maps. Run as many as the cameras need, anywhere on the bus.
 name: extractor
 entry: services.extractor.service:main
-config: shared.pipeline.extraction:ExtractorConfig
+config: shared.pipeline.extraction:ExtractorServiceConfig
 inputs:
   jobs: {key: "d3f/{rig}/jobs/{pool}/{worker}", type: RgbdFrame, kind: queryable, when: "jobs from the dispatcher"}
 outputs:

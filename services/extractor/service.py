@@ -8,12 +8,12 @@ import logging
 import threading
 
 from shared.node import Node, service_main
-from shared.pipeline.extraction import ExtractionWorker, Extractor, ExtractorConfig
+from shared.pipeline.extraction import ExtractionWorker, Extractor, ExtractorServiceConfig
 
 log = logging.getLogger("d3f.extractor")
 
 
-def run(cfg: ExtractorConfig, stop: threading.Event, bus=None) -> int:
+def run(cfg: ExtractorServiceConfig, stop: threading.Event, bus=None) -> int:
     """Serve jobs until `stop`; returns how many were answered with results."""
     node = Node("extractor", cfg.rig, cfg.bus, bus=bus)
     kind = cfg.features.get("type") if isinstance(cfg.features, dict) else cfg.features
@@ -33,4 +33,4 @@ def run(cfg: ExtractorConfig, stop: threading.Event, bus=None) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main("extractor", ExtractorConfig, run, argv)
+    return service_main("extractor", ExtractorServiceConfig, run, argv)

@@ -2,7 +2,7 @@
 # queries on them (latest value per key, or `_time=[a..b]` ranges), from people and tools (`external`).
 name: recorder
 entry: services.recorder.service:main
-config: shared.recording.stage:RecorderConfig
+config: shared.recording.stage:RecorderServiceConfig
 inputs:
   samples: {key: "d3f/{rig}/**", type: any, when: "every sample on its keys, recorded undecoded"}
   storage_queries: {key: "d3f/{rig}/**", type: any, kind: queryable, external: true, when: "queryable: true"}

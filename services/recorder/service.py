@@ -7,12 +7,12 @@ import threading
 
 from shared.bus import Bus
 from shared.node import service_main
-from shared.recording.stage import RecorderConfig, run_recorder
+from shared.recording.stage import RecorderServiceConfig, run_recorder
 
 
-def run(cfg: RecorderConfig, stop: threading.Event, bus: Bus | None = None) -> int:
+def run(cfg: RecorderServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
     return run_recorder(cfg, stop, bus).written
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main("recorder", RecorderConfig, run, argv)
+    return service_main("recorder", RecorderServiceConfig, run, argv)

@@ -3,7 +3,7 @@
 # default). It shows what is there, whatever its type; malformed samples go to its errors key.
 name: viewer
 entry: services.viewer.service:main
-config: shared.viewer:ViewerConfig
+config: shared.viewer:ViewerServiceConfig
 inputs:
   samples: {key: "d3f/{rig}/**", type: any, when: "every message on its keys"}
 outputs:

@@ -9,12 +9,12 @@ import threading
 
 from shared.bus import Bus
 from shared.node import Node, service_main
-from shared.viewer import LiveViewer, RerunLogger, ViewerConfig, open_stream
+from shared.viewer import LiveViewer, RerunLogger, ViewerServiceConfig, open_stream
 
 log = logging.getLogger("d3f.viewer")
 
 
-def run(cfg: ViewerConfig, stop: threading.Event, bus: Bus | None = None) -> int:
+def run(cfg: ViewerServiceConfig, stop: threading.Event, bus: Bus | None = None) -> int:
     node = Node("viewer", cfg.rig, cfg.bus, bus=bus)
     keys = cfg.keys.replace("{rig}", cfg.rig)
     if cfg.foxglove:
@@ -48,4 +48,4 @@ def run(cfg: ViewerConfig, stop: threading.Event, bus: Bus | None = None) -> int
 
 
 def main(argv: list[str] | None = None) -> int:
-    return service_main("viewer", ViewerConfig, run, argv)
+    return service_main("viewer", ViewerServiceConfig, run, argv)

@@ -86,10 +86,10 @@ def _record(args) -> int:
     """`d3f record`: bus samples into MCAP until the duration or Ctrl-C."""
     from shared.node import stop_on_signals
     from shared.recording.mcapio import WriterConfig
-    from shared.recording.stage import RecorderConfig, run_recorder
+    from shared.recording.stage import RecorderServiceConfig, run_recorder
 
     mb = 1 << 20
-    cfg = RecorderConfig(rig=args.rig, keys=args.keys or ["d3f/{rig}/**"], out=args.out, foxglove=args.foxglove,
+    cfg = RecorderServiceConfig(rig=args.rig, keys=args.keys or ["d3f/{rig}/**"], out=args.out, foxglove=args.foxglove,
                          duration_s=args.duration, queryable=not args.no_queryable, bus=_bus_config(args),
                          writer=WriterConfig(flush_period_s=args.flush, max_file_bytes=int(args.max_file_mb * mb),
                                              max_file_s=args.max_file_s, max_total_bytes=int(args.quota_mb * mb)))

@@ -58,7 +58,7 @@ MAX_BACKOFF_S = 60.0
 
 
 @dataclasses.dataclass
-class DispatcherConfig:
+class DispatcherServiceConfig:
     rig: str = "default"
     pool: str = "features"
     cameras: list = dataclasses.field(default_factory=list)  # empty: every camera of the rig
@@ -128,7 +128,7 @@ class WorkerState:
 class Dispatcher:
     """The pool on one bus. `on_result(job, attempt, published_ns)` (optional) hears every published result."""
 
-    def __init__(self, cfg: DispatcherConfig, bus, node=None, on_result=None):
+    def __init__(self, cfg: DispatcherServiceConfig, bus, node=None, on_result=None):
         self.cfg = cfg
         self.bus = bus
         self.node = node

@@ -45,7 +45,7 @@ TORCH_DTYPES = ("float32", "float16", "bfloat16")
 
 
 @dataclasses.dataclass
-class ExtractorConfig:
+class ExtractorServiceConfig:
     """One extraction worker. `features`: a feature backend spec, {type: daisy} (weight-free, the default) or
     {type: dinov2, weights: DIR, device: cuda, dtype: float16} for a GPU machine. `feature_dtype`: what the
     FeatureMap carries (float16 halves the bytes that travel and that fusion reads; DAISY's unit vectors lose
@@ -150,7 +150,7 @@ class Extractor:
     them with the frame whichever identity it uses. feats (h, w, C) in `feature_dtype`, the backend's map
     contract (corners aligned, `scale` image pixels per cell); masks a label map (H, W), ids 1..M of this image."""
 
-    def __init__(self, cfg: ExtractorConfig, backend=None, mask_backend=None):
+    def __init__(self, cfg: ExtractorServiceConfig, backend=None, mask_backend=None):
         self.cfg = cfg
         self.backend = backend if backend is not None else make_backend(cfg.features)
         self.mask_backend = mask_backend
@@ -191,8 +191,8 @@ class ExtractionWorker:
     slow model never blocks the session. `close()` withdraws the token and the queryable; a job still
     running is abandoned (its get ends without a reply and the dispatcher re-sends it)."""
 
-    def __init__(self, cfg: ExtractorConfig, bus, extractor: Extractor | None = None, worker_id: str | None = None,
-                 on_error=None):
+    def __init__(self, cfg: ExtractorServiceConfig, bus, extractor: Extractor | None = None,
+                 worker_id: str | None = None, on_error=None):
         self.cfg = cfg
         self.bus = bus
         self.extractor = extractor or Extractor(cfg)

@@ -34,7 +34,7 @@ log = logging.getLogger("d3f.sim_loop")
 
 @dataclasses.dataclass
 class StageConfigs:
-    """The typed configs of the deployment's stages: sim (SimServiceConfig), extractor (ExtractorConfig, or
+    """The typed configs of the deployment's stages: sim (SimServiceConfig), extractor (ExtractorServiceConfig, or
     None when no stage takes features from the bus), fusion, tracker, planner and arm (their *ServiceConfig)."""
 
     sim: object

@@ -19,7 +19,7 @@ log = logging.getLogger("d3f.recorder")
 
 
 @dataclasses.dataclass
-class RecorderConfig:
+class RecorderServiceConfig:
     """keys: key expressions to record, `{rig}` replaced by the rig. out: the first file (rotation adds
     .1, .2, … before the suffix). duration_s: stop after this long (0: until stopped). queryable: answer
     storage queries on the recorded keys."""
@@ -49,7 +49,7 @@ class RecorderConfig:
         return [k.replace("{rig}", self.rig) for k in self.keys]
 
 
-def run_recorder(cfg: RecorderConfig, stop: threading.Event, bus: Bus | None = None,
+def run_recorder(cfg: RecorderServiceConfig, stop: threading.Event, bus: Bus | None = None,
                  ready: threading.Event | None = None, end_on_failure: bool = False) -> RecorderStats:
     """Record until `stop` or `duration_s`; returns the recorder's counts. When recording has to stop (quota,
     full disk) the error goes to the errors key and the heartbeat; the node then keeps answering queries
