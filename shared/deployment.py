@@ -1,142 +1,17 @@
-"""Service manifests: each process under services/<name>/ declares in node.yaml what it reads and writes
-(key template → message type), its entry point and its config class.
-
-A port's `kind` says how it meets the bus (default: `put` for outputs, `subscribe` for inputs):
-
-  outputs  put         publishes messages of `type` on the key
-           token       holds a liveliness token on the key (no type)
-           query       sends queries on the key, each carrying a message of `type` (or none: `type: any`)
-           reply       answers queries on its queryable with messages of `type`
-  inputs   subscribe   subscribes to the key
-           liveliness  watches the liveliness tokens on the key (no type)
-           queryable   declares a queryable on the key and takes queries carrying `type`
-           replies     takes the replies of `type` to its own queries
-
-An input is produced by an output of the matching kind (subscribe ← put, liveliness ← token, queryable ←
-query, replies ← reply) on an intersecting key, with the same type; `type: any` (samples taken undecoded, or
-messages of every type) matches every type.
-
-The applications find services through these manifests and start them by the entry point they declare,
-so nothing under shared/ imports a service module by name.
-"""
+"""Deployments: which processes run together (deploy/<name>.yaml: the rig, the router, each process's service,
+config file and overrides), whether every declared input has a producer, and `d3f up`, which starts them
+supervised on this machine (restarts with back-off, one log each, their heartbeats in a status table). The
+services themselves are described by their manifests (shared/manifests.py)."""
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
-from shared import messages
-
-
-@dataclass(frozen=True)
-class Port:
-    """One declared input or output: a key template with {rig}, {camera}, {arm_id} placeholders (or
-    Zenoh wildcards), the message type's class name, and an optional condition (`when`, `backend`)."""
-
-    name: str
-    key: str
-    type: str  # a class name of shared.messages, "any", or "" (tokens)
-    when: str = ""
-    backend: str = ""
-    external: bool = False  # an input that people or tools outside the deployment send (e-stops, queries)
-    kind: str = ""  # see the module docstring (a manifest's port without one: put, or subscribe)
-
-    @property
-    def typed(self) -> bool:
-        """Whether the port carries one message type (decoded and checked by the service)."""
-        return self.type not in (ANY, "")
-
-
-OUTPUT_KINDS = ("put", "token", "query", "reply")
-INPUT_KINDS = ("subscribe", "liveliness", "queryable", "replies")
-PRODUCED_BY = {"subscribe": "put", "liveliness": "token", "queryable": "query", "replies": "reply"}
-UNTYPED_KINDS = ("token", "liveliness")
-ANY = "any"
-
-
-@dataclass(frozen=True)
-class Manifest:
-    name: str
-    entry: str  # "module:function", called with the service's argv
-    config: str  # "module:ConfigClass"
-    inputs: tuple[Port, ...] = field(default_factory=tuple)
-    outputs: tuple[Port, ...] = field(default_factory=tuple)
-    path: Path | None = None
-
-    def main(self):
-        module, func = self.entry.split(":")
-        return getattr(importlib.import_module(module), func)
-
-    def config_class(self):
-        module, cls = self.config.split(":")
-        return getattr(importlib.import_module(module), cls)
-
-
-def services_root() -> Path:
-    """The folder of the installed `services` package (found without importing it)."""
-    spec = importlib.util.find_spec("services")
-    if spec is None or not spec.submodule_search_locations:
-        raise RuntimeError("the services package is not installed: run `make venv` (or `pip install -e .` in your "
-                           "environment)")
-    return Path(list(spec.submodule_search_locations)[0])
-
-
-def _ports(raw, where: str, kinds: tuple[str, ...]) -> tuple[Port, ...]:
-    if not isinstance(raw, dict):
-        raise ValueError(f"{where}: expected a mapping of name → {{key, type}}, got {type(raw).__name__}")
-    out = []
-    for name, spec in raw.items():
-        if not isinstance(spec, dict) or "key" not in spec:
-            raise ValueError(f"{where}.{name}: needs `key` (and `type`)")
-        unknown = set(spec) - {"key", "type", "kind", "when", "backend", "external"}
-        if unknown:
-            raise ValueError(f"{where}.{name}: unknown keys {sorted(unknown)}")
-        kind = str(spec.get("kind", kinds[0]))
-        if kind not in kinds:
-            raise ValueError(f"{where}.{name}: kind {kind!r} is not one of {list(kinds)}")
-        if kind in UNTYPED_KINDS:
-            if spec.get("type", "") != "":
-                raise ValueError(f"{where}.{name}: a {kind} port carries no message: drop its `type`")
-        elif "type" not in spec:
-            raise ValueError(f"{where}.{name}: needs `type` (a message type of shared.messages, or {ANY!r})")
-        elif spec["type"] != ANY and not isinstance(getattr(messages, spec["type"], None), type):
-            raise ValueError(f"{where}.{name}: {spec['type']!r} is not a message type of shared.messages")
-        out.append(Port(name, spec["key"], str(spec.get("type", "")), str(spec.get("when", "")),
-                        str(spec.get("backend", "")), bool(spec.get("external", False)), kind))
-    return tuple(out)
-
-
-def load_manifest(path: Path) -> Manifest:
-    raw = yaml.safe_load(Path(path).read_text())
-    if not isinstance(raw, dict):
-        raise ValueError(f"{path}: a manifest is a mapping")
-    missing = {"name", "entry", "config"} - set(raw)
-    if missing:
-        raise ValueError(f"{path}: missing {sorted(missing)}")
-    for what in ("entry", "config"):
-        if ":" not in str(raw[what]):
-            raise ValueError(f"{path}: {what} must be 'module:attribute', got {raw[what]!r}")
-    return Manifest(raw["name"], raw["entry"], raw["config"],
-                    _ports(raw.get("inputs") or {}, f"{path}: inputs", INPUT_KINDS),
-                    _ports(raw.get("outputs") or {}, f"{path}: outputs", OUTPUT_KINDS), Path(path))
-
-
-def manifests(root: Path | None = None) -> dict[str, Manifest]:
-    """Every service's manifest, by service name."""
-    root = root or services_root()
-    found = {}
-    for path in sorted(root.glob("*/node.yaml")):
-        m = load_manifest(path)
-        if m.name != path.parent.name:
-            raise ValueError(f"{path}: name {m.name!r} differs from its folder {path.parent.name!r}")
-        found[m.name] = m
-    return found
-
+from shared.manifests import ANY, PRODUCED_BY, key_pattern, manifests
 
 # -- deployments: which processes run together ---------------------------------------------------------------
 @dataclass(frozen=True)
@@ -227,13 +102,6 @@ def effective_config(proc: ProcessSpec, extra: tuple[str, ...] = ()):
     from shared.config import load
 
     return load(manifests()[proc.service].config_class(), proc.config, list(proc.set) + list(extra))
-
-
-def key_pattern(template: str, rig: str) -> str:
-    """A manifest key template → a Zenoh key expression: {rig} filled in, other placeholders any chunk."""
-    import re
-
-    return re.sub(r"\{[a-z_]+\}", "*", template.replace("{rig}", rig))
 
 
 def unproduced_inputs(dep: DeploymentSpec) -> list[str]:

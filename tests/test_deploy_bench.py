@@ -12,7 +12,7 @@ import yaml
 
 from shared.bench import baseline_fused_features, measure
 from shared.cli import build_parser
-from shared.deployment import manifests
+from shared.manifests import manifests
 from shared.core.fusion import DescriptorField
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,7 +18,7 @@ import yaml
 from shared import operations
 from shared.cli import build_parser
 from shared.config import load
-from shared.deployment import manifests
+from shared.manifests import manifests
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"

@@ -47,7 +47,7 @@ def test_every_input_of_the_default_deployment_has_a_producer():
 
 def test_manifest_ports_are_checked(tmp_path):
     """A port's kind fits its direction, tokens carry no type, every other port one (or `any`)."""
-    from shared.deployment import load_manifest
+    from shared.manifests import load_manifest
 
     head = "name: x\nentry: a:b\nconfig: c:d\n"
     for body, match in (("inputs: {t: {key: k, kind: token}}", "not one of"),

@@ -21,7 +21,7 @@ import pytest
 import zenoh
 
 from shared import keys
-from shared.deployment import key_pattern, manifests
+from shared.manifests import key_pattern, manifests
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -534,7 +534,7 @@ def test_dispatcher_service_heartbeat_says_what_is_missing():
 
 def test_bench_pipeline_is_a_suite_of_the_command_line():
     from shared.cli import build_parser
-    from shared.deployment import manifests
+    from shared.manifests import manifests
 
     assert build_parser().parse_args(["bench", "pipeline", "--quick"]).suite == "pipeline"
     assert {"dispatcher", "extractor"} <= set(manifests())

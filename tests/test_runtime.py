@@ -70,7 +70,7 @@ def test_a_thread_budget_of_zero_leaves_the_defaults_and_a_negative_one_is_refus
 
 
 def test_every_numeric_service_config_has_a_one_thread_default():
-    from shared.deployment import manifests
+    from shared.manifests import manifests
 
     found = manifests()
     for name in NUMERIC_SERVICES:

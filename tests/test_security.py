@@ -25,7 +25,7 @@ from shared import acl, keys, operations, security
 from shared.bus import Bus, open_session
 from shared.codec import decode, encode
 from shared.config import BusConfig, ConfigError
-from shared.deployment import manifests
+from shared.manifests import manifests
 from shared.messages import ArmCommand, ArmState, Heartbeat
 from shared.node import Heartbeats
 from tests.conftest import free_port, wait_for
@@ -577,7 +577,7 @@ def _includes(outer: str, inner: str) -> bool:
 
 def _declared(m) -> dict:
     """A manifest's key expressions (any rig) by the grant each needs."""
-    from shared.deployment import key_pattern
+    from shared.manifests import key_pattern
 
     out = {f: set() for f in GRANT_FIELDS}
     for port in m.inputs + m.outputs:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.deployment import manifests
+from shared.manifests import manifests
 
 
 def register(sub) -> None:

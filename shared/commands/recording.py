@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from shared.config import BusConfig
-from shared.deployment import manifests
+from shared.manifests import manifests
 
 
 def register(sub) -> None:
