@@ -103,8 +103,8 @@ class RouterServiceConfig:
     """The router service (services/router): a Python session in router mode listening on `listen`."""
 
     rig: str = "default"
-    listen: list = dataclasses.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    multicast_scouting: bool = False
+    listen: list = dataclasses.field(default_factory=lambda: ["tcp/127.0.0.1:7447"])  # the endpoints it accepts on
+    multicast_scouting: bool = False  # find peers by multicast (off: only configured endpoints)
 
     def validate(self):
         if not self.listen:

@@ -142,3 +142,114 @@ def key_pattern(template: str, rig: str) -> str:
     import re
 
     return re.sub(r"\{[a-z_]+\}", "*", template.replace("{rig}", rig))
+
+
+# -- the config's parameters, documented in node.yaml ----------------------------------------------------------
+PARAMETERS_HEADER = ("# parameters: every field of the config class, its type, default and meaning (generated from the "
+                     "class:\n# python -m shared.manifests --write; tests/test_manifests.py checks it is current)\n")
+
+
+def _field_comments(cls) -> tuple[dict[str, str], dict[str, str]]:
+    """Each field's comment in the class's source: (its own: the one on its line or the block right above it,
+    the block above the group it ends: for the uncommented fields right after a commented one)."""
+    import inspect
+    import io
+    import textwrap
+    import tokenize
+
+    src = textwrap.dedent(inspect.getsource(cls))
+    lines = src.splitlines()
+    trailing = {}
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT and lines[tok.start[0] - 1][:tok.start[1]].strip():
+            trailing[tok.start[0] - 1] = tok.string.lstrip("#").strip()
+
+    def block_above(j):
+        above = []
+        while j >= 0 and lines[j].strip().startswith("#"):
+            above.insert(0, lines[j].strip().lstrip("#").strip())
+            j -= 1
+        return " ".join(above)
+
+    own, group = {}, {}
+    for i, line in enumerate(lines):
+        name = line.strip().split(":", 1)[0]
+        if not name.isidentifier() or not line.startswith("    ") or line.startswith("     ") or ":" not in line:
+            continue
+        if i in trailing or block_above(i - 1):
+            own.setdefault(name, trailing.get(i) or block_above(i - 1))
+            continue
+        j = i - 1
+        while j >= 0 and lines[j].strip() and not lines[j].strip().startswith("#") and j not in trailing:
+            j -= 1  # a field of the same group without a comment of its own
+        if block_above(j):
+            group.setdefault(name, block_above(j))
+    return own, group
+
+
+# Fields that mean the same in every service's config, documented once.
+COMMON_PARAMETERS = {
+    "rig": "the rig this service belongs to: the <rig> of every key it reads and writes",
+    "bus": "the Zenoh session: mode, connect/listen endpoints, auth (see shared.config.BusConfig)",
+    "arm_id": "which arm of the rig (the <id> of the arm's keys)",
+    "cameras": "the camera ids that make a frame set",
+    "mu": "truncation μ of the signed distance, metres (the paper's 0.02)",
+    "threads": "CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget",
+    "arm_base_xyz_m": "the arm's base position in the world frame, metres (the simulated rig's mount)",
+    "arm_base_rpy_rad": "the arm's base orientation in the world frame: roll, pitch, yaw (rad)",
+    "base_xyz_m": "the arm's base position in the world frame, metres (the simulated rig's mount)",
+    "base_rpy_rad": "the arm's base orientation in the world frame: roll, pitch, yaw (rad)",
+    "stale_after_s": "an input silent this long makes the heartbeat `degraded`",
+    "max_image_pixels": "largest image (H·W) a frame, mask or feature grid may have; larger ones are refused",
+}
+
+
+def config_parameters(cls) -> dict[str, dict]:
+    """{field: {type, default, about}} of a config dataclass, in field order; a nested config's default is
+    named by its class (its own fields are documented where it is defined)."""
+    import dataclasses
+
+    own, group = _field_comments(cls)
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = None
+        if dataclasses.is_dataclass(default):
+            default = f"{type(default).__name__}() ({type(default).__module__}.{type(default).__name__})"
+        elif isinstance(default, tuple):
+            default = list(default)
+        about = own.get(f.name) or COMMON_PARAMETERS.get(f.name) or group.get(f.name, "")
+        out[f.name] = {"type": str(f.type), "default": default, "about": about}
+    return out
+
+
+def parameters_text(cls) -> str:
+    """The `parameters:` section of a node.yaml, header included."""
+    return PARAMETERS_HEADER + yaml.safe_dump({"parameters": config_parameters(cls)}, sort_keys=False,
+                                              allow_unicode=True, width=116, default_flow_style=None)
+
+
+def write_parameters(manifest: Manifest) -> bool:
+    """Rewrite the manifest's parameters section from its config class; True when the file changed."""
+    text = manifest.path.read_text()
+    head = text.split(PARAMETERS_HEADER)[0].rstrip("\n") + "\n\n"
+    new = head + parameters_text(manifest.config_class())
+    if new != text:
+        from shared.files import write_text
+
+        write_text(manifest.path, new)
+        return True
+    return False
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python -m shared.manifests --write  (regenerates every services/*/node.yaml parameters)")
+    for m in manifests().values():
+        print(f"{m.path}: {'written' if write_parameters(m) else 'current'}")

@@ -337,14 +337,14 @@ class ViewerServiceConfig:
 
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
-    keys: str = "d3f/{rig}/**"
-    url: str = ""
-    rrd: str = "recordings/live.rrd"
+    keys: str = "d3f/{rig}/**"  # what it subscribes to
+    url: str = ""  # a rerun viewer to stream to, e.g. rerun+http://127.0.0.1:9876/proxy
+    rrd: str = "recordings/live.rrd"  # without url: the file it writes
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
-    capacity: int = 64
-    foxglove: bool = False
-    foxglove_host: str = "127.0.0.1"
-    foxglove_port: int = 8765
+    capacity: int = 64  # samples waiting for the logging thread; older ones drop when it falls behind
+    foxglove: bool = False  # serve Foxglove's WebSocket protocol instead of rerun (read-only)
+    foxglove_host: str = "127.0.0.1"  # the address the Foxglove server listens on (loopback)
+    foxglove_port: int = 8765  # its port
     arm_base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
     arm_base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)

@@ -12,6 +12,7 @@ token on a new key fails here until its service declares it. Keys built only as 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import inspect
 from dataclasses import dataclass
 from functools import lru_cache
@@ -223,3 +224,45 @@ def test_the_reader_sees_what_matters():
     assert "rgbd" not in fusion and "keypoints" in fusion  # publish_frame is not reached from fusion
     planner = {u.pattern for u in key_uses("planner")}
     assert "d3f/*/errors/arm/error" in planner  # literal arguments are kept
+
+
+def test_every_manifest_documents_its_config_parameters_as_the_class_defines_them():
+    """node.yaml's `parameters` (type, default, meaning of each config field) are what the config class says
+    today: `python -m shared.manifests --write` regenerates them; every field has a meaning."""
+    import dataclasses
+
+    import yaml
+
+    from shared.manifests import PARAMETERS_HEADER, config_parameters, parameters_text
+
+    for name, m in manifests().items():
+        text = m.path.read_text()
+        assert PARAMETERS_HEADER in text, f"{m.path}: no parameters section (python -m shared.manifests --write)"
+        assert text.endswith(parameters_text(m.config_class())), \
+            f"{m.path}: parameters out of date (python -m shared.manifests --write)"
+        documented = yaml.safe_load(text)["parameters"]
+        assert list(documented) == [f.name for f in dataclasses.fields(m.config_class())], name
+        empty = [k for k, v in documented.items() if not v["about"]]
+        assert not empty, f"{name}: fields without a meaning: {empty}"
+        assert config_parameters(m.config_class()) == documented
+
+
+def test_a_field_comment_is_read_from_its_line_the_block_above_or_its_group():
+    from shared.manifests import config_parameters
+
+    @dataclasses.dataclass
+    class Probe:
+        rig: str = "r"
+        size_m: float = 0.5  # the size
+        # A block for the group
+        # of two lines.
+        first: int = 1
+        second: int = 2
+        third: int = 3  # its own
+        fourth: list = dataclasses.field(default_factory=lambda: [1, 2])
+
+    ps = config_parameters(Probe)
+    assert ps["size_m"] == {"type": "float", "default": 0.5, "about": "the size"}
+    assert ps["first"]["about"] == ps["second"]["about"] == "A block for the group of two lines."
+    assert ps["third"]["about"] == "its own" and ps["fourth"] == {"type": "list", "default": [1, 2], "about": ""}
+    assert ps["rig"]["about"].startswith("the rig this service belongs to")

@@ -84,8 +84,8 @@ class CameraServiceConfig:
 
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
-    backend: dict = dataclasses.field(default_factory=lambda: {"type": "synth"})
-    rate_hz: float = 2.0
+    backend: dict = dataclasses.field(default_factory=lambda: {"type": "synth"})  # realsense, oak, dataset, synth
+    rate_hz: float = 2.0  # frame sets per second
     max_frame_sets: int = 0  # 0 = run until stopped
     publish_masks: bool = True  # ground-truth segmentation of simulated sources, labelled sim-oracle
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)

@@ -46,12 +46,12 @@ class ArmServiceConfig:
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     arm_id: str = "gen3"
-    backend: dict = dataclasses.field(default_factory=lambda: {"type": "sim"})
+    backend: dict = dataclasses.field(default_factory=lambda: {"type": "sim"})  # sim, or kortex and its settings
     # The calibrated arm mount: base_link in the world, position (m) and roll-pitch-yaw (rad).
     base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
     base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
-    rate_hz: float = 100.0
-    speed_scale: float = 0.5
+    rate_hz: float = 100.0  # control period of the command loop and the state it publishes
+    speed_scale: float = 0.5  # fraction of the joint speed limits a motion may use at most
     max_command_age_s: float = 0.2  # older commands are dropped, never executed late
     future_tolerance_s: float = 0.05  # commands stamped further ahead than this (a wrong clock) are dropped
     command_queue: int = 8  # commands waiting behind the motion in progress; more are dropped

@@ -60,18 +60,18 @@ MAX_BACKOFF_S = 60.0
 @dataclasses.dataclass
 class DispatcherServiceConfig:
     rig: str = "default"
-    pool: str = "features"
+    pool: str = "features"  # the pool's name: its workers join it under d3f/<rig>/jobs/<pool>/…
     cameras: list = dataclasses.field(default_factory=list)  # empty: every camera of the rig
     # What every job's replies must hold, one message each: "features" (FeatureMap), "masks" (InstanceMasks).
     results: list = dataclasses.field(default_factory=lambda: ["features"])
     job_timeout_s: float = 5.0  # no answer by then: the worker is stalled and the job goes to another
-    max_attempts: int = 3
+    max_attempts: int = 3  # workers a frame is tried on before it is given up (and reported)
     max_pending_per_camera: int = 1  # frames waiting for a worker per camera; 1 = latest wins
-    busy_backoff_s: float = 0.2
+    busy_backoff_s: float = 0.2  # a worker that answered busy is not asked again for this long
     max_image_pixels: int = 1920 * 1080  # larger frames are refused before they are held
-    stats_period_s: float = 1.0
-    rgbd_stale_after_s: float = 2.0
-    latency_window: int = 200
+    stats_period_s: float = 1.0  # PoolStats every this many seconds
+    rgbd_stale_after_s: float = 2.0  # no camera frame for this long makes the heartbeat `degraded`
+    latency_window: int = 200  # jobs the PoolStats latency percentiles are taken over
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
     def validate(self):

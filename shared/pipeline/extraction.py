@@ -53,9 +53,9 @@ class ExtractorServiceConfig:
 
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
-    pool: str = "features"
-    features: object = dataclasses.field(default_factory=lambda: {"type": "daisy"})
-    feature_dtype: str = "float32"
+    pool: str = "features"  # which dispatcher's pool it joins
+    features: object = dataclasses.field(default_factory=lambda: {"type": "daisy"})  # the feature backend spec
+    feature_dtype: str = "float32"  # of the published maps: float32 or float16 (half the bytes)
     # Instance masks too (optional): a per-image mask backend, e.g. {type: grounded-sam, grounding_dino: DIR,
     # sam: DIR, device: cuda}, asked for the text `queries`. Its ids are per image (see PER_VIEW); the
     # dispatcher of such a pool takes `results: [features, masks]`.
@@ -63,7 +63,7 @@ class ExtractorServiceConfig:
     queries: list = dataclasses.field(default_factory=list)
     # Largest frame (H·W pixels) a job may carry; larger ones are refused before any work (default 1080p).
     max_image_pixels: int = 1920 * 1080
-    worker_id: str = ""
+    worker_id: str = ""  # its name in the pool; "": pid + random
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
     def validate(self):

@@ -28,10 +28,10 @@ class FusionServiceConfig:
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     cameras: list = dataclasses.field(default_factory=lambda: ["0", "1", "2", "3"])
-    bounds: list = dataclasses.field(default_factory=lambda: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2])  # world m
-    per_instance: int = 100
+    bounds: list = dataclasses.field(default_factory=lambda: [-0.4, 0.4, -0.35, 0.35, 0.0, 0.2])  # x0 x1 y0 y1 z0 z1, world m
+    per_instance: int = 100  # keypoints per instance (farthest point sampling)
     mu: float = DEFAULT_MU_M
-    device: str = "cpu"
+    device: str = "cpu"  # torch device of the field's evaluation: cpu or cuda
     # Where instance masks come from: "bus" (InstanceMasks messages: extraction workers or the sim), or a
     # mask backend computed here from the frames, e.g. {"type": "geometry"}.
     masks: object = "bus"

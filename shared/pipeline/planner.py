@@ -95,7 +95,7 @@ class PlannerServiceConfig:
     contact_velocity_scale: float = 0.35
     gripper_wait_s: float = 0.8  # the fingers' travel after a gripper command
     settle_s: float = 0.5  # after coming home, before the scene counts as settled
-    motion_timeout_s: float = 60.0
+    motion_timeout_s: float = 60.0  # an action the arm does not report done by then ends the loop
     track_timeout_s: float = 60.0  # waiting for a fresh track after an action
     start_timeout_s: float = 0.0  # 0: wait for the goal, the arm and a track for ever
     stale_after_s: float = 2.0

@@ -25,17 +25,17 @@ class RecorderServiceConfig:
     storage queries on the recorded keys."""
 
     rig: str = "default"
-    keys: list = dataclasses.field(default_factory=lambda: ["d3f/{rig}/**"])
-    out: str = "recordings/session.mcap"
-    duration_s: float = 0.0
-    queryable: bool = True
-    max_queue_mb: float = 512.0
+    keys: list = dataclasses.field(default_factory=lambda: ["d3f/{rig}/**"])  # key expressions to record
+    out: str = "recordings/session.mcap"  # the first file; rotation adds .1, .2, … before the suffix
+    duration_s: float = 0.0  # stop after this long; 0: until stopped
+    queryable: bool = True  # answer storage queries on the recorded keys
+    max_queue_mb: float = 512.0  # samples waiting for the writer; beyond, new ones are dropped (counted)
     # Also write Foxglove's well-known schemas (shared.recording.foxglove_view) beside the project's channels,
     # so Foxglove shows the file as it is; the arm's links are drawn on the mount below.
     foxglove: bool = False
     arm_base_xyz_m: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_XYZ_M))
     arm_base_rpy_rad: list = dataclasses.field(default_factory=lambda: list(gen3.DEFAULT_BASE_RPY_RAD))
-    writer: WriterConfig = dataclasses.field(default_factory=WriterConfig)
+    writer: WriterConfig = dataclasses.field(default_factory=WriterConfig)  # flushing, rotation, quota of the files
     bus: BusConfig = dataclasses.field(default_factory=BusConfig)
 
     def validate(self):
