@@ -9,8 +9,8 @@ import pytest
 from shared.core.correspondence import correspond, goal_correspondences, heatmap, mask_to_cells
 from shared.core.dynamics import PushConfig, RigidPickPlace, RigidPush, planar_matrix
 from shared.core.objective import GoalSequence, ReprojectionCost, project
-from shared.core.planning import (ACTION_PICK_PLACE, ACTION_PUSH, Planner, PlannerConfig, decode_action, kabsch,
-                                  pose_to_vec, ransac_rigid, top_down_pose, vec_to_pose)
+from shared.core.planning import ACTION_PICK_PLACE, ACTION_PUSH, Planner, PlannerConfig, decode_action
+from shared.core.rigid import kabsch, pose_to_vec, ransac_rigid, top_down_pose, vec_to_pose
 from shared.core.synth import look_at
 
 K_REF = np.array([[461.0, 0, 319.5], [0, 461.0, 239.5], [0, 0, 1]])

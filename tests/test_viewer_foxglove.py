@@ -73,7 +73,7 @@ def tf_tree(entries) -> dict[tuple[int, str], tuple[str, np.ndarray]]:
     for t, _, m in entries:
         for tr in m.transforms:
             q = np.array([tr.rotation.w, tr.rotation.x, tr.rotation.y, tr.rotation.z])
-            from shared.core.planning import matrix_from_quat
+            from shared.core.rigid import matrix_from_quat
 
             pose = np.eye(4)
             pose[:3, :3] = matrix_from_quat(q)

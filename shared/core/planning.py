@@ -36,8 +36,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.core.cem import cem
 from shared.core.dynamics import RigidPickPlace, RigidPush, planar_matrix
+from shared.core.grasp import Grasp, GraspPlanner
 from shared.core.objective import GoalSequence, RegionCost, ReprojectionCost
+from shared.core.rigid import planar_goal_alignment, pose_to_vec, top_down_pose, vec_to_pose
 
 log = logging.getLogger(__name__)
 
@@ -45,57 +48,6 @@ ACTION_PICK_PLACE = "pick_place_tcp_base_xyz_quat_wxyz"
 ACTION_PUSH = "push_tcp_base_xyz_quat_wxyz"
 ACTION_SIZE = 15
 INFEASIBLE_PX2 = 1e7  # the cost a screened-out candidate gets (px², far above any reachable cost)
-
-
-# -- poses ----------------------------------------------------------------------------------------------------
-def quat_from_matrix(rot: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation → unit quaternion (w, x, y, z) with w ≥ 0."""
-    m = np.asarray(rot, float)
-    tr = np.trace(m)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def matrix_from_quat(q) -> np.ndarray:
-    """Quaternion (w, x, y, z) → (3, 3) rotation."""
-    w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def pose_to_vec(pose: np.ndarray) -> np.ndarray:
-    """(4, 4) pose → (7,) position (m) and quaternion (w, x, y, z)."""
-    return np.concatenate([pose[:3, 3], quat_from_matrix(pose[:3, :3])])
-
-
-def vec_to_pose(vec) -> np.ndarray:
-    """(7,) position and quaternion (w, x, y, z) → (4, 4) pose."""
-    vec = np.asarray(vec, float)
-    out = np.eye(4)
-    out[:3, :3] = matrix_from_quat(vec[3:7])
-    out[:3, 3] = vec[:3]
-    return out
-
-
-def top_down_pose(xyz, yaw_rad: float) -> np.ndarray:
-    """The primitives' top-down TCP pose (world): TCP z along world −z, fingers closing along yaw + 90°."""
-    from shared.robot.primitives import top_down_pose as _td
-
-    return _td(xyz, yaw_rad)
 
 
 def decode_action(row: np.ndarray, mount) -> tuple[int, np.ndarray, np.ndarray]:
@@ -107,145 +59,6 @@ def decode_action(row: np.ndarray, mount) -> tuple[int, np.ndarray, np.ndarray]:
     return int(round(row[0])), mount.to_world(vec_to_pose(row[1:8])), mount.to_world(vec_to_pose(row[8:15]))
 
 
-# -- rigid alignment ------------------------------------------------------------------------------------------
-def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation R (d, d) and translation t (d,) minimising Σ w ‖R src + t − dst‖², for (n, d) point sets
-    with d = 2 or 3 (weighted Kabsch/Umeyama without scale; a reflection is turned into the nearest
-    rotation)."""
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
-    if src.shape != dst.shape or src.ndim != 2 or len(src) < 2:
-        raise ValueError(f"kabsch needs two (n ≥ 2, d) sets of the same shape, got {src.shape}, {dst.shape}")
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, float)
-    if w.sum() <= 0:
-        raise ValueError("kabsch weights sum to zero")
-    w = w / w.sum()
-    mu_s, mu_d = w @ src, w @ dst
-    cov = (dst - mu_d).T @ ((src - mu_s) * w[:, None])
-    u, _, vt = np.linalg.svd(cov)
-    fix = np.eye(src.shape[1])
-    fix[-1, -1] = np.sign(np.linalg.det(u @ vt)) or 1.0
-    rot = u @ fix @ vt
-    return rot, mu_d - rot @ mu_s
-
-
-@dataclass
-class Alignment:
-    """R (d, d), t (d,): dst ≈ R src + t; inliers (n,) bool; rms_m the inlier RMS residual."""
-
-    rotation: np.ndarray
-    translation: np.ndarray
-    inliers: np.ndarray
-    rms_m: float
-
-
-def ransac_rigid(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None, threshold: float = 0.01,
-                 iterations: int = 200, seed: int = 0) -> Alignment:
-    """A rigid transform dst ≈ R src + t robust to outliers: minimal samples (2 points in 2D, 3 in 3D, drawn
-    in proportion to the weights), the hypothesis with the largest inlier weight (residual ≤ threshold, in
-    the points' units) wins, then a weighted Kabsch fit on its inliers, repeated once on the refit's inliers."""
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
-    n, dim = src.shape
-    w = np.ones(n) if weights is None else np.asarray(weights, float)
-    m = 2 if dim == 2 else 3
-    ok = w > 0
-    if ok.sum() < m:
-        raise ValueError(f"ransac needs at least {m} points with positive weight, got {int(ok.sum())}")
-    rng = np.random.default_rng(seed)
-    p = w / w.sum()
-    best_score, best_in = -1.0, None
-    for _ in range(iterations):
-        idx = rng.choice(n, m, replace=False, p=p)
-        if np.linalg.norm(src[idx[0]] - src[idx[1]]) < 1e-6:
-            continue
-        rot, t = kabsch(src[idx], dst[idx])
-        res = np.linalg.norm(src @ rot.T + t - dst, axis=1)
-        inl = (res <= threshold) & ok
-        score = w[inl].sum()
-        if score > best_score:
-            best_score, best_in = score, inl
-    if best_in is None or best_in.sum() < m:
-        best_in = ok
-    for _ in range(2):
-        rot, t = kabsch(src[best_in], dst[best_in], w[best_in])
-        res = np.linalg.norm(src @ rot.T + t - dst, axis=1)
-        refit = (res <= threshold) & ok
-        if refit.sum() >= m:
-            best_in = refit
-    rot, t = kabsch(src[best_in], dst[best_in], w[best_in])
-    res = np.linalg.norm(src @ rot.T + t - dst, axis=1)
-    return Alignment(rot, t, best_in, float(np.sqrt(np.mean(res[best_in] ** 2))))
-
-
-def backproject_to_planes(uv: np.ndarray, z_world: np.ndarray, intrinsics: np.ndarray,
-                          world_to_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where the rays through pixels uv (n, 2) of a camera (intrinsics (3, 3), world_to_camera (4, 4),
-    world→camera) meet the horizontal planes z = z_world (n,) (world metres). Returns (n, 3) world points
-    and ok (n,) bool: false where the ray is parallel to its plane or meets it behind the camera."""
-    uv = np.asarray(uv, float)
-    kinv = np.linalg.inv(intrinsics)
-    rays_cam = np.c_[uv, np.ones(len(uv))] @ kinv.T
-    c2w = np.linalg.inv(world_to_camera)
-    rays = rays_cam @ c2w[:3, :3].T
-    origin = c2w[:3, 3]
-    dz = rays[:, 2]
-    safe = np.where(np.abs(dz) < 1e-9, 1e-9, dz)
-    lam = (np.asarray(z_world, float) - origin[2]) / safe
-    ok = (np.abs(dz) >= 1e-9) & (lam > 0)
-    return origin + lam[:, None] * rays, ok
-
-
-def planar_goal_alignment(points: np.ndarray, cost: ReprojectionCost, threshold_m: float = 0.01,
-                          iterations: int = 200, seed: int = 0) -> tuple[float, np.ndarray, np.ndarray] | None:
-    """The planar rigid motion (rotation θ rad about the vertical axis through the points' xy centroid,
-    translation t (2,) m) that best carries one instance's keypoints (n, 3, world) to their goal pixels:
-    each goal pixel is back-projected onto the horizontal plane at its keypoint's current height (a planar
-    motion on the table keeps heights), then a 2D Kabsch fit with RANSAC (outliers: wrong correspondences)
-    on the xy coordinates, weighted by the confidences. `cost` covers exactly these points. Returns (θ, t,
-    inliers (n,)), or None when fewer than 2 keypoints have a usable goal."""
-    target, ok = backproject_to_planes(cost.goal_uv, points[:, 2], cost.intrinsics, cost.world_to_camera)
-    use = ok & (cost.weights > 0)
-    if use.sum() < 2:
-        return None
-    pivot = points[:, :2].mean(0)
-    res = ransac_rigid(points[use, :2] - pivot, target[use, :2] - pivot, cost.weights[use], threshold_m,
-                       iterations, seed)
-    theta = float(math.atan2(res.rotation[1, 0], res.rotation[0, 0]))
-    inliers = np.zeros(len(points), bool)
-    inliers[np.nonzero(use)[0][res.inliers]] = True
-    return theta, res.translation, inliers
-
-
-# -- sampling optimiser ---------------------------------------------------------------------------------------
-def cem(cost_fn, mean: np.ndarray, std: np.ndarray, samples: int = 64, iterations: int = 4,
-        elite_fraction: float = 0.15, lower: np.ndarray | None = None, upper: np.ndarray | None = None,
-        rng: np.random.Generator | None = None, extra: np.ndarray | None = None):
-    """Cross-entropy method: Gaussian samples (samples, D) around mean (D,) with std (D,), clipped to
-    [lower, upper]; the elite fraction refits the Gaussian, each iteration. cost_fn maps (B, D) → (B,).
-    `extra` (E, D) candidates are evaluated in the first iteration too (e.g. an analytic initialisation),
-    and the best candidate ever seen is kept. Returns (best x (D,), best cost, every candidate (K, D) and
-    its cost (K,), sorted by cost)."""
-    rng = rng or np.random.default_rng(0)
-    mean, std = np.asarray(mean, float).copy(), np.asarray(std, float).copy()
-    n_elite = max(2, int(round(samples * elite_fraction)))
-    seen_x, seen_c = [], []
-    for it in range(iterations):
-        x = mean + rng.standard_normal((samples, len(mean))) * std
-        x[0] = mean  # the current mean is always a candidate
-        if it == 0 and extra is not None:
-            x = np.vstack([np.atleast_2d(extra), x])
-        if lower is not None or upper is not None:
-            x = np.clip(x, lower, upper)
-        c = np.asarray(cost_fn(x), float)
-        seen_x.append(x)
-        seen_c.append(c)
-        elite = x[np.argsort(c)[:n_elite]]
-        mean = elite.mean(0)
-        std = np.maximum(elite.std(0), 1e-6)  # a floor keeps sampling alive where elites agree
-    allx, allc = np.vstack(seen_x), np.concatenate(seen_c)
-    order = np.argsort(allc, kind="stable")
-    return allx[order[0]], float(allc[order[0]]), allx[order], allc[order]
-
-
 # Candidates closer than these (per parameter) to one the safety layer refused count as the same one:
 # (θ rad, tx m, ty m) of a placement and (φ rad, offset m, length m) of a push.
 SCALE_PICK_PLACE = np.array([0.05, 0.01, 0.01])
@@ -254,64 +67,6 @@ SCALE_PUSH = np.array([0.1, 0.01, 0.01])
 
 def _near_any(x: np.ndarray, refused: list, scale: np.ndarray) -> bool:
     return any(np.all(np.abs(x - r) < scale) for r in refused)
-
-
-def _grasp_axis(xy: np.ndarray, step_deg: float = 5.0, tolerance_m: float = 0.002) -> np.ndarray:
-    """The unit direction (2,) a parallel grasp of points xy (n, 2) should close across (its "long axis"):
-    of the directions whose width across is within tolerance of the narrowest, the middle of the widest
-    such range. A box's faces give one narrow direction; a mug's body is as narrow in every direction but
-    the handle's, and the middle of that range keeps the fingers away from the handle; a shoe's or a fork's
-    length gives one."""
-    xy = np.asarray(xy, float)
-    if len(xy) < 3:
-        return np.array([1.0, 0.0])
-    angles = np.radians(np.arange(0.0, 180.0, step_deg))
-    across = np.stack([-np.sin(angles), np.cos(angles)], 1)
-    width = np.ptp(xy @ across.T, axis=0)
-    ok = width <= width.min() + tolerance_m
-    n = len(ok)
-    # The longest circular run of narrow directions (180° wraps onto 0°).
-    best_len, best_start, i = 0, int(np.argmin(width)), 0
-    if ok.all():
-        return np.array([1.0, 0.0])
-    start = int(np.argmin(ok))  # a direction that is not narrow: runs cannot wrap past it
-    run = 0
-    for j in range(1, n + 1):
-        idx = (start + j) % n
-        if ok[idx]:
-            run += 1
-            if run > best_len:
-                best_len, best_start = run, (idx - run + 1) % n
-        else:
-            run = 0
-    a = angles[best_start] + math.radians(step_deg) * (best_len - 1) / 2
-    return np.array([math.cos(a), math.sin(a)])
-
-
-def _poor_contact(along: np.ndarray, across: np.ndarray, width_m: float, band_m: float = 0.004,
-                  tolerance: float = 0.15, floor_m: float = 0.01, flat: bool = False) -> bool:
-    """Whether the part under the fingers (keypoints relative to the fingers' centre: along the principal
-    axis, across it; the pads width_m wide) is a poor thing to squeeze between parallel pads. Two signs of
-    the narrowing end of a round body (the pads touch it only at their inner edge and squeeze it out) or of
-    a step, like a fork's head beside its handle (touched by a corner): on either side, the keypoints within
-    band_m of the part's extreme across (where a pad touches first) lie, on average, more than a quarter of
-    the pads' width towards one end; or the part's width in the pads' three bands (those with 4 keypoints
-    or more) differs by more than `tolerance` of it (at least floor_m). With `flat` (a grasp away from the
-    keypoints' centroid, where a round body narrows), every such band must reach within band_m of both
-    extremes. A box's face, or a body grasped through its middle, touches the pads all along."""
-    if len(along) < 3:
-        return True
-    for ext in (across.max(), across.min()):
-        near = np.abs(across - ext) <= band_m
-        if abs(float(along[near].mean())) > width_m / 4:
-            return True
-    edges = np.linspace(-width_m / 2, width_m / 2, 4)
-    bands = [across[(along >= lo) & (along <= hi)] for lo, hi in zip(edges[:-1], edges[1:])]
-    bands = [b for b in bands if len(b) >= 4]
-    widths = [float(np.ptp(b)) for b in bands]
-    if len(widths) >= 2 and (max(widths) - min(widths)) > max(tolerance * max(widths), floor_m):
-        return True
-    return flat and any(b.max() < across.max() - band_m or b.min() > across.min() + band_m for b in bands)
 
 
 # -- the planner ----------------------------------------------------------------------------------------------
@@ -383,17 +138,6 @@ class PlannerConfig:
 
 
 @dataclass
-class Grasp:
-    """A planned grasp: pose (4, 4) world TCP or None (not graspable: reason); opening_m how far the fingers
-    open for it (and for its release); blocked_pose the grasp that other instances are in the way of."""
-
-    pose: np.ndarray | None
-    opening_m: float
-    reason: str = ""
-    blocked_pose: np.ndarray | None = None
-
-
-@dataclass
 class PlanResult:
     """status: "action" (actions[0] is the next one to execute), "done" (the goal is reached) or "refused"
     (no safe action lowers the cost; `reason` says why). actions (T, 15) in the arm base frame (see the
@@ -461,6 +205,7 @@ class Planner:
         self.stroke_m = gen3.GRIPPER_STROKE_M
         # How far the fingertips reach below the TCP along its z axis (down for a top-down pose).
         self.tip_below_tcp_m = gen3.GRIPPER_BASE_LENGTH_M + gen3.FINGER_LENGTH_M - gen3.TCP_OFFSET_M
+        self.grasps = GraspPlanner(self.cfg, self.stroke_m, self.tip_below_tcp_m, safety.limits.table_z_m)
 
     # -- the public entry point ------------------------------------------------------------------------------
     def plan(self, points: np.ndarray, instance: np.ndarray, goal, q_current, mode: str | None = None,
@@ -605,82 +350,20 @@ class Planner:
                                pose_to_vec(self.mount.to_base(second_world))])
 
     # -- pick and place --------------------------------------------------------------------------------------
+    # -- pick and place --------------------------------------------------------------------------------------
     def fingers_hit(self, pose: np.ndarray, obstacles: np.ndarray, opening_m: float | None = None) -> bool:
-        """Whether the fingers of a top-down TCP pose (world), open opening_m (default the full stroke), would
-        come down on any of the obstacle points (m, 3, world): the two fingers and the gap between them
-        (finger_width_m along the TCP's x; the opening plus both fingers' finger_thickness_m across; from
-        the fingertips up), grown by finger_clearance_m."""
-        obstacles = np.asarray(obstacles, float).reshape(-1, 3)
-        if not len(obstacles):
-            return False
-        c = self.cfg
-        opening = self.stroke_m if opening_m is None else opening_m
-        inv = np.linalg.inv(pose)
-        p = obstacles @ inv[:3, :3].T + inv[:3, 3]
-        reach = opening / 2 + c.finger_thickness_m + c.finger_clearance_m
-        return bool(((np.abs(p[:, 0]) <= c.finger_width_m / 2 + c.finger_clearance_m) & (np.abs(p[:, 1]) <= reach)
-                     & (p[:, 2] <= self.tip_below_tcp_m + c.finger_clearance_m)).any())
+        """`GraspPlanner.fingers_hit` with this planner's gripper and table."""
+        return self.grasps.fingers_hit(pose, obstacles, opening_m)
 
     def grasp_for(self, pts: np.ndarray, obstacles=None) -> tuple[np.ndarray | None, str]:
         """`plan_grasp` without the opening: (TCP pose (4, 4) world or None, reason)."""
         g = self.plan_grasp(pts, obstacles)
         return g.pose, g.reason
 
-    def plan_grasp(self, pts: np.ndarray, obstacles=None) -> "Grasp":
-        """A top-down grasp of one instance's keypoints (n, 3, world), fingers closing across the axis
-        `_grasp_axis` picks. Along that axis, grasp positions are tried from the instance's centre of mass (a
-        volume estimate) outwards (grasp_offsets_m); at each, the fingers' footprint (finger_width_m wide)
-        holds the part of the object they will close on: its keypoints above the fingertips, with the TCP
-        grasp_depth_m below the part's top, or the fingertips raised (grasp_step_m, keeping min_contact_m)
-        while that keeps a wider part lower down (a shoe's sole) below them. The first position and height
-        whose part is narrower than the open gripper less grip_margin and touches the pads well
-        (`_poor_contact`) wins, centred between the part's extremes across the axis (both fingers touch at
-        once; the object is not shoved), unless the fingers would come down on `obstacles` (m, 3: the other
-        instances' keypoints). The fingers open only to the part's width plus open_margin_m on each side. The
-        fingertips never go nearer the table than the clearance."""
-        c = self.cfg
-        xy = pts[:, :2]
-        # Near the centre of mass, estimated by volume: each keypoint weighted by its height above the table
-        # (a tall part of an object holds more of it than its low rim does).
-        height = np.maximum(pts[:, 2] - self.safety.limits.table_z_m, 0.0) + 1e-3
-        centre = (xy * height[:, None]).sum(0) / height.sum()
-        major = _grasp_axis(xy)
-        yaw = float(math.atan2(major[1], major[0]))
-        across_axis = np.array([-major[1], major[0]])
-        along = (xy - centre) @ major
-        across = (xy - centre) @ across_axis
-        z_min = self.safety.limits.table_z_m + self.tip_below_tcp_m + c.fingertip_clearance_m
-        limit = self.stroke_m - c.grip_margin_m
-        at_centre, blocked = math.inf, None
-        for off in c.grasp_offsets_m:
-            if not along.min() <= off <= along.max():
-                continue
-            slab = np.abs(along - off) <= c.finger_width_m / 2
-            if slab.sum() < 3:
-                continue
-            top = float(pts[slab, 2].max())
-            # Fingertips as low as the grasp depth allows, raised in steps while the part they would close on
-            # (every keypoint above them) is too wide or touches the pads badly: a shoe is held by its upper
-            # just above the sole, by near-vertical sides, not by the curved top.
-            tip = max(top - c.grasp_depth_m - self.tip_below_tcp_m, z_min - self.tip_below_tcp_m)
-            highest = max(top - c.min_contact_m, tip)  # a thin object (a fork) at the lowest level alone
-            while tip <= highest + 1e-9:
-                part = slab & (pts[:, 2] >= tip - c.fingertip_clearance_m)
-                width = float(np.ptp(across[part])) if part.any() else 0.0
-                at_centre = min(at_centre, width) if off == 0.0 else at_centre
-                if width <= limit and not _poor_contact(along[part] - off, across[part], c.finger_width_m,
-                                                        flat=off != 0.0):
-                    mid = centre + major * off + across_axis * (across[part].min() + across[part].max()) / 2
-                    pose = top_down_pose([mid[0], mid[1], tip + self.tip_below_tcp_m], yaw)
-                    opening = min(self.stroke_m, width + 2 * c.open_margin_m)
-                    if obstacles is not None and self.fingers_hit(pose, obstacles, opening):
-                        blocked = blocked or Grasp(pose, opening, "the fingers would come down on another instance")
-                        break
-                    return Grasp(pose, opening, "")
-                tip += c.grasp_step_m
-        if blocked is not None:
-            return Grasp(None, blocked.opening_m, blocked.reason, blocked.pose)
-        return Grasp(None, self.stroke_m, f"{at_centre * 1000:.0f} mm across, wider than the gripper opens")
+    def plan_grasp(self, pts: np.ndarray, obstacles=None) -> Grasp:
+        """`GraspPlanner.plan_grasp` (a top-down grasp of one instance's keypoints (n, 3, world)) with this
+        planner's gripper and table."""
+        return self.grasps.plan_grasp(pts, obstacles)
 
     def _plan_pick_place(self, points, instance, cost_fn: ReprojectionCost, aligns: dict, q0,
                          push_only=frozenset()) -> PlanResult:
@@ -903,7 +586,7 @@ class Planner:
                 g = self.plan_grasp(pts, others)
                 if g.pose is None:
                     continue
-                found = self._aside(j, sel, g, kind, keep, points, instance, cost_fn, aligns, q0)
+                found = self._place_aside(j, sel, g, (kind, keep), points, instance, cost_fn, aligns, q0)
                 if found is not None:
                     grasp, place, qs, moved = found
                     note = f"instance {j}: moved aside for instance {k} ({'its placement' if kind == 'spot' else 'its grasp'})"
@@ -913,11 +596,18 @@ class Planner:
                                       np.array([g.opening_m]))
         return None
 
-    def _aside(self, j, sel, g, kind, keep, points, instance, cost_fn, aligns, q0):
+    def _place_aside(self, blocker: int, rows: np.ndarray, grasp: Grasp, keep_clear_of: tuple, points, instance,
+                     cost_fn, aligns: dict, q_start):
+        """Where instance `blocker` (its keypoints points[rows], picked with `grasp`) can go to be out of the
+        way: clear of every instance and of `keep_clear_of`, ("spot", (m, 3) world points another instance's
+        placement needs) or ("grasp", the blocked Grasp whose fingers would come down on it); turned as its goal
+        alignment (aligns) says, the candidates nearest its own goal first. (grasp pose, place pose,
+        configurations, moved keypoints) of the first one the safety layer passes from q_start, or None."""
+        kind, keep = keep_clear_of
         c = self.cfg
-        pts = points[sel]
+        pts = points[rows]
         pivot = pts[:, :2].mean(0)
-        init = aligns.get(int(j))
+        init = aligns.get(int(blocker))
         theta = 0.0 if init is None else float(init[0])
         # Where things already are (the table), not wherever the arm reaches: the instances' extent, grown.
         lo = np.maximum(np.asarray(self.safety.limits.workspace_min_m[:2]) + c.workspace_margin_m,
@@ -933,9 +623,9 @@ class Planner:
         t = centres - pivot
         tfs = planar_matrix(np.full(len(t), theta), t, np.broadcast_to(pivot, t.shape))
         moved = np.einsum("bij,nj->bni", tfs[:, :3, :3], pts) + tfs[:, None, :3, 3]
-        place_xyz = np.einsum("bij,j->bi", tfs[:, :3, :3], g.pose[:3, 3]) + tfs[:, :3, 3]
+        place_xyz = np.einsum("bij,j->bi", tfs[:, :3, :3], grasp.pose[:3, 3]) + tfs[:, :3, 3]
         ok = (self.reach_violation(place_xyz) + self.reach_violation(place_xyz + [0, 0, c.lift_m])) == 0
-        others = points[instance != j]
+        others = points[instance != blocker]
         if len(others) and ok.any():
             d = np.linalg.norm(moved[ok][:, :, None, :2] - others[None, None, :, :2], axis=-1).min((1, 2))
             ok[np.nonzero(ok)[0][d < c.place_clearance_m + 0.01]] = False
@@ -949,9 +639,9 @@ class Planner:
         if not ok.any():
             return None
         idx = np.nonzero(ok)[0]
-        costs = cost_fn.subset(sel)(moved[idx])
+        costs = cost_fn.subset(rows)(moved[idx])
         for i in idx[np.argsort(costs)][:c.max_safety_candidates]:
-            found = self._safe_grasp_place(g.pose, tfs[i], g.opening_m, points, instance, sel, others, q0)
+            found = self._safe_grasp_place(grasp.pose, tfs[i], grasp.opening_m, points, instance, rows, others, q_start)
             if not isinstance(found, str):
                 return found
         return None

@@ -64,7 +64,7 @@ def urdf_parents(urdf_path: str | Path = gen3.URDF_PATH) -> dict[str, str]:
 
 def _rotation_quat(rot: np.ndarray) -> np.ndarray:
     """(3, 3) rotation → quaternion (x, y, z, w), Foxglove's order."""
-    from shared.core.planning import quat_from_matrix
+    from shared.core.rigid import quat_from_matrix
 
     w, x, y, z = quat_from_matrix(rot)
     return np.array([x, y, z, w])
