@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from shared.bench import baseline_fused_features, measure
+from shared.bench.common import baseline_fused_features, measure
 from shared.cli import build_parser
 from shared.manifests import manifests
 from shared.core.fusion import DescriptorField
@@ -95,7 +95,7 @@ def test_readme_opens_with_the_setup_commands():
 def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
     _, views, _ = synth_scene
     maps = [torch.randn(12, 16, 24) for _ in views]
-    from shared.bench import query_points
+    from shared.bench.common import query_points
 
     pts = query_points(views, 3000)
     band = _band_points(views, 200)
@@ -145,7 +145,7 @@ def test_measure_reports_time_and_memory():
     """`measure` as `d3f bench` runs it: in a process of its own. In a test worker another test's leftover
     thread (a session's, a supervisor's) can free memory while the array is resident, which hides it from the
     high-water mark; `make bench` has no such neighbours."""
-    code = ("import json, numpy as np; from shared.bench import measure; "
+    code = ("import json, numpy as np; from shared.bench.common import measure; "
             "s, p, o = measure(lambda: np.ones(20_000_000).sum(), repeats=3); "
             "print(json.dumps([s, p, float(o)]))")
     run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -210,7 +210,7 @@ def test_gpu_benchmark_says_plainly_there_is_no_gpu_and_succeeds(capsys):
 
 
 def test_keypoint_agreement_measures_distance_to_the_box_paths_accepted_points():
-    from shared.bench import keypoint_agreement
+    from shared.bench.fusion_set import keypoint_agreement
     from shared.core.keypoints import KeypointResult
 
     rng = np.random.default_rng(0)

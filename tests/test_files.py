@@ -115,7 +115,7 @@ def test_dataset_and_mesh_writers_leave_no_temporary_files(tmp_path, synth_scene
 # robot description renders for the kinematics library. Recordings are streamed instead: a file being
 # recorded must be readable while it grows and after a crash (complete chunks, shared/recording/mcapio.py).
 # Recordings and process logs are appended to while they are read (crash-safe by flushing, not by renaming).
-_EXEMPT = {"shared/files.py", "shared/bench.py", "shared/robot/description.py", "shared/recording/mcapio.py",
+_EXEMPT = {"shared/files.py", "shared/bench/common.py", "shared/bench/suites.py", "shared/robot/description.py", "shared/recording/mcapio.py",
            "shared/deployment.py"}
 _DIRECT_WRITE = re.compile(r"np\.savez(_compressed)?\(|np\.save\(|cv2\.imwrite\(|\.write_text\(|\.write_bytes\("
                            r"|\bopen\([^)]*[\"'][wax]b?[\"']|\.tofile\(|torch\.save\(")

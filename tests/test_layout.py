@@ -33,7 +33,7 @@ RANKS = [
     ("shared.perception", 4), ("shared.sim", 4),
     ("shared.bus", 5), ("shared.drivers", 5),
     ("shared.node", 6), ("shared.pipeline", 6), ("shared.recording", 6),
-    ("shared.cli", 7), ("shared.workflows", 7), ("shared.bench", 7), ("shared.bench_contention", 7), ("shared.evaluation", 7),
+    ("shared.cli", 7), ("shared.workflows", 7), ("shared.bench", 7), ("shared.evaluation", 7),
     ("shared.training", 7), ("shared.viz", 7), ("shared.deployment", 7), ("shared.viewer", 7),
     ("shared.operations", 7), ("shared.commands", 7), ("shared.manifests", 7),
     ("services", 8),

@@ -546,7 +546,7 @@ def test_bench_pipeline_splits_a_stage_latency_along_its_last_input():
     whose feature map the consumer missed is counted but not split."""
     import types
 
-    from shared.bench import _POOL_PARTS, _stage_latency
+    from shared.bench.pipeline import _POOL_PARTS, _stage_latency
 
     ms = 1_000_000
     views = [types.SimpleNamespace(camera_id=c) for c in ("0", "1")]

@@ -187,7 +187,7 @@ def test_the_deployment_table_counts_starting_as_not_ready():
 
 
 def test_the_contention_benchmark_variants_are_valid_fusion_configs(capsys):
-    from shared.bench_contention import CONTENTION_VARIANTS, print_contention
+    from shared.bench.contention import CONTENTION_VARIANTS, print_contention
     from shared.config import load
     from shared.pipeline.fusion import FusionServiceConfig
 

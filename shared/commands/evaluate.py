@@ -123,18 +123,19 @@ def _train_dynamics(args) -> int:
 
 def _bench(args) -> int:
     """`d3f bench SUITE`: figures and ratios against the baselines run in the same process."""
-    from shared import bench, bench_contention
+    from shared import bench
+    from shared.bench import contention
 
     results = bench.run(args.suite, quick=args.quick, reference=args.reference, data=args.data,
                         variants=args.variants.split(",") if args.variants else None)
     if args.suite in ("contention", "all"):  # its own module: it builds on bench's pipeline probe
-        results["contention"] = bench_contention.bench_contention(args.quick)
+        results["contention"] = contention.bench_contention(args.quick)
     if args.json:
         print(json.dumps(results, indent=1))
     else:
         bench.print_results(results)
         if "contention" in results:
-            bench_contention.print_contention(results["contention"])
+            contention.print_contention(results["contention"])
     return 0
 
 
