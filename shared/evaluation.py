@@ -35,7 +35,7 @@ log = logging.getLogger("d3f.eval")
 # d3fields: fused descriptors (and on debris the learned GNN dynamics); 2d: single-view descriptors; rigid:
 # d3fields with the rigid push model (debris: what the learned dynamics are compared with).
 METHODS = ("d3fields", "2d", "rigid")
-PLANNER_MODE = {"rearrange": "pick_place", "push": "push", "debris": "push"}  # the task → the planner's mode
+PLANNER_MODE = {"rearrange": "pick_place", "push": "push", "debris": "push", "mug-upright": "upright"}  # the task → the planner's mode
 # Per task, the settings of its kind of goal, per service (before the evaluation's own sets, which may change
 # them): debris is granular, its goal a region to push every piece into, with more pushes than one object
 # needs, and fewer keypoints per piece: 8, as the learned dynamics are trained (a piece is a centimetre).

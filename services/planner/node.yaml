@@ -23,7 +23,7 @@ parameters:
   rig: {type: str, default: default, about: 'the rig this service belongs to: the <rig> of every key it reads and writes'}
   threads: {type: int, default: 1, about: 'CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget'}
   arm_id: {type: str, default: gen3, about: which arm of the rig (the <id> of the arm's keys)}
-  mode: {type: str, default: pick_place, about: pick_place | push}
+  mode: {type: str, default: pick_place, about: 'pick_place | push | upright (stand lying instances up first, then pick_place)'}
   planning:
     type: dict
     default: {}

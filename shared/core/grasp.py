@@ -81,6 +81,36 @@ class Grasp:
     blocked_pose: np.ndarray | None = None
 
 
+def lying_axis(pts: np.ndarray, table_z_m: float = 0.0, max_axis_z: float = 0.5,
+               min_height_m: float = 0.03) -> np.ndarray | None:
+    """The horizontal unit axis (3,) of a body lying on its side (a mug, a bottle), or None when it stands
+    (or is flat: its top less than min_height_m above the table, like a pad): the principal axis of its
+    keypoints (n, 3, world), lying when that axis is within max_axis_z (its z component) of horizontal.
+    Measured on simulated mugs: lying 0.01–0.07, standing 0.99–1.0."""
+    pts = np.asarray(pts, float)
+    if len(pts) < 6 or pts[:, 2].max() - table_z_m < min_height_m:
+        return None
+    axis = np.linalg.svd(pts - pts.mean(0), full_matrices=False)[2][0]
+    if abs(axis[2]) >= max_axis_z:
+        return None
+    flat = np.array([axis[0], axis[1], 0.0])
+    return flat / np.linalg.norm(flat)
+
+
+def lying_centre(pts: np.ndarray, axis: np.ndarray, table_z_m: float) -> tuple[np.ndarray, float]:
+    """(centre (3,) world, length m along the axis) of a lying round body: midway along `axis` between its
+    extreme keypoints; across it, under its top ridge (the keypoints within 8 mm of the highest: a handle
+    sticking out sideways does not shift it); at half its top's height above the table."""
+    pts = np.asarray(pts, float)
+    along = pts @ axis
+    top = pts[pts[:, 2] >= pts[:, 2].max() - 0.008]
+    across_dir = np.array([-axis[1], axis[0], 0.0])
+    mid_along = (along.min() + along.max()) / 2
+    centre = axis * mid_along + across_dir * float(np.mean(top @ across_dir))
+    centre[2] = table_z_m + (pts[:, 2].max() - table_z_m) / 2
+    return centre, float(np.ptp(along))
+
+
 class GraspPlanner:
     """Grasps for a gripper of stroke_m whose fingertips reach tip_below_tcp_m below its TCP, above a table at
     table_z_m (world), with the finger and margin settings of `cfg` (a PlannerConfig: finger_width_m,
@@ -106,11 +136,12 @@ class GraspPlanner:
         return bool(((np.abs(p[:, 0]) <= c.finger_width_m / 2 + c.finger_clearance_m) & (np.abs(p[:, 1]) <= reach)
                      & (p[:, 2] <= self.tip_below_tcp_m + c.finger_clearance_m)).any())
 
-    def plan_grasp(self, pts: np.ndarray, obstacles=None) -> "Grasp":
+    def plan_grasp(self, pts: np.ndarray, obstacles=None, major: np.ndarray | None = None) -> "Grasp":
         """A top-down grasp of one instance's keypoints (n, 3, world), fingers closing across the axis
-        `grasp_axis` picks. Along that axis, grasp positions are tried from the instance's centre of mass (a
-        volume estimate) outwards (grasp_offsets_m); at each, the fingers' footprint (finger_width_m wide)
-        holds the part of the object they will close on: its keypoints above the fingertips, with the TCP
+        `grasp_axis` picks (or `major` (2,), a unit direction given by the caller: a lying body's axis). Along
+        that axis, grasp positions are tried from the instance's centre of mass (a volume estimate) outwards
+        (grasp_offsets_m); at each, the fingers' footprint (finger_width_m wide) holds the part of the object
+        they will close on: its keypoints above the fingertips, with the TCP
         grasp_depth_m below the part's top, or the fingertips raised (grasp_step_m, keeping min_contact_m)
         while that keeps a wider part lower down (a shoe's sole) below them. The first position and height
         whose part is narrower than the open gripper less grip_margin and touches the pads well
@@ -124,7 +155,7 @@ class GraspPlanner:
         # (a tall part of an object holds more of it than its low rim does).
         height = np.maximum(pts[:, 2] - self.table_z_m, 0.0) + 1e-3
         centre = (xy * height[:, None]).sum(0) / height.sum()
-        major = grasp_axis(xy)
+        major = grasp_axis(xy) if major is None else np.asarray(major, float) / np.linalg.norm(major)
         yaw = float(math.atan2(major[1], major[0]))
         across_axis = np.array([-major[1], major[0]])
         along = (xy - centre) @ major

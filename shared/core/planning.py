@@ -38,15 +38,17 @@ import numpy as np
 
 from shared.core.cem import cem
 from shared.core.dynamics import RigidPickPlace, RigidPush, planar_matrix
-from shared.core.grasp import Grasp, GraspPlanner
+from shared.core.grasp import Grasp, GraspPlanner, lying_axis, lying_centre
 from shared.core.objective import GoalSequence, RegionCost, ReprojectionCost
-from shared.core.rigid import planar_goal_alignment, pose_to_vec, top_down_pose, vec_to_pose
+from shared.core.rigid import (backproject_to_planes, planar_goal_alignment, pose_to_vec, rotation_about,
+                               top_down_pose, vec_to_pose)
 
 log = logging.getLogger(__name__)
 
 ACTION_PICK_PLACE = "pick_place_tcp_base_xyz_quat_wxyz"
 ACTION_PUSH = "push_tcp_base_xyz_quat_wxyz"
 ACTION_SIZE = 15
+PLANNER_MODES = ("pick_place", "push", "upright")
 INFEASIBLE_PX2 = 1e7  # the cost a screened-out candidate gets (px², far above any reachable cost)
 
 
@@ -122,13 +124,20 @@ class PlannerConfig:
     push_margin_m: float = 0.02  # the stroke starts this far behind the instance
     max_push_m: float = 0.2
     push_length_cost_px2_per_m: float = 20.0  # prefers short strokes among equally good ones
+    # Upright mode (the mug-upright task): an instance lying on its side (grasp.lying_axis, its principal
+    # axis within upright_axis_z of horizontal) is first stood up: grasped top-down across that axis,
+    # reorient_grasp_depth_m below its top (the fingertips under a round body's widest line: held above it,
+    # a mug slips out when the wrist turns), turned by 90° about the fingers' closing direction and set on
+    # its end at its goal; once no instance lies, the mode plans as pick_place (position and turn).
+    upright_axis_z: float = 0.5
+    reorient_grasp_depth_m: float = 0.06
     # Safety checking of the chosen candidates.
     max_safety_candidates: int = 8
     ik_restarts: int = 3
 
     def validate(self) -> None:
-        if self.mode not in ("pick_place", "push"):
-            raise ValueError(f"planner mode must be pick_place or push, got {self.mode!r}")
+        if self.mode not in PLANNER_MODES:
+            raise ValueError(f"planner mode must be one of {PLANNER_MODES}, got {self.mode!r}")
         if self.samples < 4 or self.iterations < 1 or not 0 < self.elite_fraction <= 1:
             raise ValueError("need samples ≥ 4, iterations ≥ 1, elite_fraction in (0, 1]")
         if self.tolerance_px <= 0 or self.push_horizon < 1 or self.max_safety_candidates < 1:
@@ -220,9 +229,9 @@ class Planner:
         if points.ndim != 2 or points.shape[1] != 3 or instance.shape != (len(points),):
             raise ValueError(f"points must be (N, 3) with instance (N,), got {points.shape}, {instance.shape}")
         mode = mode or self.cfg.mode
-        if mode not in ("pick_place", "push"):
-            raise ValueError(f"planner mode must be pick_place or push, got {mode!r}")
-        action_type = ACTION_PICK_PLACE if mode == "pick_place" else ACTION_PUSH
+        if mode not in PLANNER_MODES:
+            raise ValueError(f"planner mode must be one of {PLANNER_MODES}, got {mode!r}")
+        action_type = ACTION_PUSH if mode == "push" else ACTION_PICK_PLACE
         stage = 0
         if isinstance(goal, GoalSequence):
             # Advance past the stages that are met, judged like the planner judges its own goal.
@@ -238,10 +247,18 @@ class Planner:
         robust, aligns = self.robust_cost(points, instance, cost_fn)
         per = [ck for ck, wk in robust.instance_costs(points, instance).values() if wk > 0]
         rms = math.sqrt(max(per)) if per else 0.0
+        q0 = np.asarray(q_current, float)
+        if mode == "upright":
+            lying = {int(k): a for k in np.unique(instance) if (a := lying_axis(
+                points[instance == k], self.grasps.table_z_m, self.cfg.upright_axis_z)) is not None}
+            if lying:  # standing it up comes first, whatever its keypoints' error says
+                res = self._plan_stand_up(points, instance, cost_fn, lying, q0)
+                res.cost, res.stage = now, stage
+                return res
+            mode = "pick_place"
         if rms <= tol:
             return self._empty("done", action_type, now, stage, f"RMS error of every instance ≤ {tol} px "
                                f"(largest {rms:.1f} px)")
-        q0 = np.asarray(q_current, float)
         if mode == "pick_place" and isinstance(cost_fn, RegionCost):
             raise ValueError("a goal region (granular material) is reached by pushing: use the push mode")
         if mode == "pick_place":
@@ -335,10 +352,17 @@ class Planner:
 
     def pick_place_poses(self, grasp: np.ndarray, place: np.ndarray) -> list:
         """The TCP poses (world) `grasp_and_place` passes through: pre-grasp, grasp, lift, pre-place, place,
-        retreat."""
+        retreat; after a place that is not top-down (an instance stood up), a seventh: above the retreat
+        with the wrist turned back to top-down, so that the way home starts from a top-down configuration
+        (a joint move from the turned wrist swings the fingers through the table)."""
         c = self.cfg
-        return [self._raised(grasp, c.approach_m), grasp, self._raised(grasp, c.lift_m),
-                self._raised(place, c.lift_m), place, self._raised(place, c.approach_m)]
+        poses = [self._raised(grasp, c.approach_m), grasp, self._raised(grasp, c.lift_m),
+                 self._raised(place, c.lift_m), place, self._raised(place, c.approach_m)]
+        if place[2, 2] > -0.9:  # the TCP's z axis is not pointing down
+            # The fingers keep their closing direction (the TCP's y): only the turn about it is undone.
+            back = top_down_pose(place[:3, 3], math.atan2(place[1, 1], place[0, 1]) - math.pi / 2)
+            poses.append(self._raised(back, c.approach_m + c.lift_m))
+        return poses
 
     def push_poses(self, start: np.ndarray, end: np.ndarray) -> list:
         """The TCP poses (world) `push` passes through: approach, stroke start, stroke end, retreat."""
@@ -349,7 +373,6 @@ class Planner:
         return np.concatenate([[float(k)], pose_to_vec(self.mount.to_base(first_world)),
                                pose_to_vec(self.mount.to_base(second_world))])
 
-    # -- pick and place --------------------------------------------------------------------------------------
     # -- pick and place --------------------------------------------------------------------------------------
     def fingers_hit(self, pose: np.ndarray, obstacles: np.ndarray, opening_m: float | None = None) -> bool:
         """`GraspPlanner.fingers_hit` with this planner's gripper and table."""
@@ -645,6 +668,68 @@ class Planner:
             if not isinstance(found, str):
                 return found
         return None
+
+    # -- standing a lying instance up -------------------------------------------------------------------------
+    def _plan_stand_up(self, points, instance, cost_fn: ReprojectionCost, lying: dict, q0) -> PlanResult:
+        """One pick-and-place that stands a lying instance (lying: index → its horizontal axis (3,)) on its
+        end at its goal: a top-down grasp across the axis, reorient_grasp_depth_m below its top; the place
+        pose the grasp turned by ±90° about the fingers' closing direction (the axis then vertical; of the two
+        turns the first the safety layer passes, the wrist on the arm's side first) with the body's centre
+        above its goal: the mean of its keypoints' goal pixels back-projected to half its length above the
+        table. Which end ends down the keypoints do not say. The pick_place mode then corrects position and
+        turn. Instances in order of their goal weight; refused with the reasons when none can be stood up."""
+        import dataclasses
+
+        c = self.cfg
+        deep = GraspPlanner(dataclasses.replace(c, grasp_depth_m=c.reorient_grasp_depth_m), self.stroke_m,
+                            self.tip_below_tcp_m, self.grasps.table_z_m)
+        table_z = self.grasps.table_z_m
+        reasons = []
+        order = sorted(lying, key=lambda k: -float(cost_fn.weights[instance == k].sum()))
+        for k in order:
+            sel = np.nonzero(instance == k)[0]
+            pts, axis = points[sel], lying[k]
+            g = deep.plan_grasp(pts, points[instance != k], major=axis[:2])
+            if g.pose is None:
+                reasons.append(f"instance {k}: no grasp ({g.reason})")
+                continue
+            centre, length = lying_centre(pts, axis, table_z)
+            sub = cost_fn.subset(sel)
+            w = np.asarray(sub.weights, float)
+            if w.sum() <= 0:
+                reasons.append(f"instance {k}: no goal pixels")
+                continue
+            uv = (np.asarray(sub.goal_uv, float) * w[:, None]).sum(0) / w.sum()
+            up_z = table_z + length / 2 + c.place_drop_m
+            goal, ok = backproject_to_planes(uv[None], np.array([up_z]), sub.intrinsics, sub.world_to_camera)
+            if not ok[0]:
+                reasons.append(f"instance {k}: its goal is not on the table")
+                continue
+            target = np.array([goal[0, 0], goal[0, 1], up_z])
+            close_dir = g.pose[:3, 1]  # the fingers close along the TCP's y axis
+            base_dir = target[:2] - np.asarray(self.mount.xyz_m[:2])
+            turns = []
+            for sign in (1.0, -1.0):
+                rot = rotation_about(close_dir, sign * math.pi / 2)
+                place = np.eye(4)
+                place[:3, :3] = rot @ g.pose[:3, :3]
+                place[:3, 3] = target + rot @ (g.pose[:3, 3] - centre)
+                turns.append((-float(place[:2, 2] @ base_dir), rot, place))  # approach away from the base first
+            why = ""
+            for _, rot, place in sorted(turns, key=lambda t: t[0]):
+                ok, qs, why = self.check_poses(self.pick_place_poses(g.pose, place), q0)
+                if not ok:
+                    continue
+                moved = points.copy()
+                moved[sel] = (pts - centre) @ rot.T + target
+                note = f"instance {k}: stood up (lying along {np.round(axis[:2], 2).tolist()})"
+                return PlanResult("action", ACTION_PICK_PLACE, self.encode(k, g.pose, place)[None],
+                                  np.stack([g.pose, place])[None], moved[None], 0.0,
+                                  np.array([float(cost_fn(moved))]), [np.stack(qs)], "", 0, [note],
+                                  np.array([g.opening_m]))
+            reasons.append(f"instance {k}: unsafe: {why}")
+        return self._empty("refused", ACTION_PICK_PLACE, 0.0, 0, "no lying instance can be stood up: " +
+                           "; ".join(reasons))
 
     # -- pushing ---------------------------------------------------------------------------------------------
     def _push_strokes(self, state: np.ndarray, anchor: np.ndarray, params: np.ndarray):

@@ -43,6 +43,13 @@ def matrix_from_quat(q) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def rotation_about(axis, angle_rad: float) -> np.ndarray:
+    """(3, 3) rotation by angle_rad about the axis (3,) (Rodrigues)."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle_rad) * kx + (1 - math.cos(angle_rad)) * kx @ kx
+
+
 def pose_to_vec(pose: np.ndarray) -> np.ndarray:
     """(4, 4) pose → (7,) position (m) and quaternion (w, x, y, z)."""
     return np.concatenate([pose[:3, 3], quat_from_matrix(pose[:3, :3])])

@@ -41,7 +41,7 @@ class PlannerServiceConfig:
     rig: str = "default"
     threads: int = 1  # CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget
     arm_id: str = "gen3"
-    mode: str = "pick_place"  # pick_place | push
+    mode: str = "pick_place"  # pick_place | push | upright (stand lying instances up first, then pick_place)
     planning: dict = dataclasses.field(default_factory=dict)  # PlannerConfig fields (mode is set above)
     max_actions: int = 0  # 0: two per labelled object of the goal plus two (pushes: six)
     # Goal descriptors: "color" (the goal image at 1/goal_stride, RGB in 0..1, like fusion's colour
@@ -106,8 +106,10 @@ class PlannerServiceConfig:
         from shared.robot.mount import ArmMount
         from shared.robot.safety import SafetyLimits
 
-        if self.mode not in ("pick_place", "push"):
-            raise ValueError(f"mode must be pick_place or push, got {self.mode!r}")
+        from shared.core.planning import PLANNER_MODES
+
+        if self.mode not in PLANNER_MODES:
+            raise ValueError(f"mode must be one of {PLANNER_MODES}, got {self.mode!r}")
         known = {f.name for f in dataclasses.fields(PlannerConfig)}
         unknown = set(self.planning) - known
         if unknown:
@@ -435,7 +437,8 @@ class ClosedLoop:
         _, first, second = decode_action(plan.next_action, self.mount)
         base = self.mount.to_base
         if plan.action_type == ACTION_PICK_PLACE:
-            pre, grasp, lift, pre_place, place, retreat = self.planner.pick_place_poses(first, second)
+            poses = self.planner.pick_place_poses(first, second)
+            pre, grasp, lift, pre_place, place, retreat = poses[:6]
             # Only as wide as the planner checked the fingers clear the neighbours at.
             opening = float(plan.openings[0]) if len(plan.openings) and plan.openings[0] > 0 else OPEN_M
             steps = [Step("gripper", "open", opening_m=opening), Step("pose", "approach", base(pre)),
@@ -445,6 +448,7 @@ class ClosedLoop:
                      Step("pose", "descend_place", base(place), contact=True),
                      Step("gripper", "release", opening_m=opening),
                      Step("pose", "retreat", base(retreat), contact=True)]
+            steps += [Step("pose", "wrist back", base(p)) for p in poses[6:]]  # after standing an instance up
         else:
             approach, start, end, retreat = self.planner.push_poses(first, second)
             steps = [Step("gripper", "close", opening_m=CLOSED_M), Step("pose", "approach", base(approach)),
