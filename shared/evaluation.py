@@ -346,8 +346,8 @@ def _episode_recording(cfg: EvalConfig, task, style, method, seed, stages):
 
 def _trace(io, looks: dict, goal_tf: dict, world, decode_action, pick_place: str) -> list:
     """One dict per executed action: the look it was planned from, its type, instance and object, the
-    object's pose (x, y mm, yaw deg) before, where a pick meant to put it, where it was at the next look and
-    its goal, the error to the goal (mm) and the per-object IoU at the next look."""
+    object's pose (x, y mm, yaw deg) and tilt before, where a pick meant to put it, where it was at the next
+    look and its goal, the error to the goal (mm) and the per-object IoU at the next look."""
     out = []
     for step, (plan, track) in enumerate(io.planned):
         if plan.actions is None or not len(plan.actions):
@@ -362,7 +362,10 @@ def _trace(io, looks: dict, goal_tf: dict, world, decode_action, pick_place: str
                      object=obj, iou=after["iou"])
         if obj:
             b, a, g = before["poses"][obj], after["poses"][obj], goal_tf.get(obj)
-            entry.update(before=_pose_row(b), reached=_pose_row(a))
+            # How far the object's own z axis leans from the world's, before and at the next look (deg): 90 for a
+            # mug lying on its side, 0 standing.
+            tilt = [round(math.degrees(math.acos(float(np.clip(t[2, 2], -1, 1)))), 1) for t in (b, a)]
+            entry.update(before=_pose_row(b), reached=_pose_row(a), tilt_deg=tilt)
             if plan.action_type == pick_place:
                 entry["planned"] = _pose_row(second @ np.linalg.inv(first) @ b)
             if g is not None:
@@ -453,9 +456,10 @@ def bar_chart(rows: list[dict], path) -> None:
                 cv2.rectangle(img, (bx, top), (bx + bw - 4, y1), colours[method][::-1], -1)
                 cv2.putText(img, f"{value:.2f}", (bx, top - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1,
                             cv2.LINE_AA)
-            cv2.putText(img, f"{task}/{style}"[:18], (x0 + g * slot, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+            cv2.putText(img, f"{task}/{style}"[:24], (x0 + g * slot, y1 + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
                         (0, 0, 0), 1, cv2.LINE_AA)
-    for m, method in enumerate(METHODS):
+    shown = [m for m in METHODS if any(r["method"] == m for r in rows)]  # the legend names what was run
+    for m, method in enumerate(shown):
         cv2.rectangle(img, (20 + 120 * m, h - 25), (34 + 120 * m, h - 11), colours[method][::-1], -1)
         cv2.putText(img, method, (40 + 120 * m, h - 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     write_image(path, img[..., ::-1])

@@ -196,3 +196,16 @@ def test_turned_goal_correspondence_is_scored_against_where_each_keypoint_lands(
         assert all(0.0 <= v <= 1.0 for k, v in r.items() if "@" in k and v is not None), r
     assert rows[0]["reg@20"] >= 0.9 and "reg_plain@20" in rows[0], rows[0]
     assert "reg@20" in evaluation.format_turn_table(rows) and "180°" in evaluation.format_turn_table(rows)
+
+
+@pytest.mark.slow
+def test_the_loop_stands_the_lying_mug_up_and_brings_it_to_its_goal():
+    """mug-upright, seed 1, in process (the deployment's loop, planner mode upright): the first action stands
+    the mug up (it leans 90° before, a few degrees after), the corrections after it bring it onto its goal
+    (measured: IoU 0 → 0.80 in four actions, loop done)."""
+    res = evaluation.run_episode("mug-upright", 1, "same", "d3fields", evaluation.EvalConfig())
+    first = res.trace[0]
+    assert first["object"] == "mug_0" and first["action"] == "pick_place", res.trace
+    assert first["tilt_deg"][0] > 60 and first["tilt_deg"][1] < 15, first
+    assert all(t["tilt_deg"][1] < 15 for t in res.trace if t.get("object") == "mug_0")  # it stays standing
+    assert res.iou_start < 0.1 and res.iou_final >= 0.6 and res.loop in ("done", "refused", "limit"), res.notes

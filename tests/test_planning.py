@@ -599,3 +599,76 @@ def test_the_planner_pushes_pieces_into_the_region_and_never_picks_them(arm):
     assert planner.plan(inside, inst, cost.with_weights(np.ones(60)), HOME_Q).status == "done"
     with pytest.raises(ValueError, match="reached by pushing"):
         planner.plan(pts, inst, cost, HOME_Q, mode="pick_place")
+
+
+# -- standing a lying instance up (the mug-upright task) -----------------------------------------------------------
+def cylinder_keypoints(centre, axis, radius, length, n=120, seed=0):
+    """n points on the surface of a closed cylinder (world metres): centre (3,), unit axis (3,)."""
+    rng = np.random.default_rng(seed)
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    u = np.cross(axis, [0, 0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    ang = rng.uniform(0, 2 * np.pi, n)
+    along = rng.uniform(-length / 2, length / 2, n)
+    r = np.full(n, radius)
+    caps = rng.random(n) < 0.2  # some on the end discs
+    along[caps] = np.sign(along[caps]) * length / 2
+    r[caps] = radius * np.sqrt(rng.random(caps.sum()))
+    return (np.asarray(centre, float) + along[:, None] * axis + (r * np.cos(ang))[:, None] * u
+            + (r * np.sin(ang))[:, None] * v)
+
+
+def test_a_lying_body_is_told_from_a_standing_one_and_a_flat_one():
+    from shared.core.grasp import lying_axis, lying_centre
+
+    axis = np.array([np.cos(0.4), np.sin(0.4), 0.0])
+    lying = cylinder_keypoints([0.05, 0.1, 0.035], axis, 0.035, 0.1)
+    found = lying_axis(lying)
+    assert found is not None and abs(abs(found @ axis) - 1) < 0.02 and found[2] == 0.0
+    centre, length = lying_centre(lying, found, 0.0)
+    np.testing.assert_allclose(centre, [0.05, 0.1, 0.035], atol=0.006)
+    assert length == pytest.approx(0.1, abs=0.005)
+    assert lying_axis(cylinder_keypoints([0.05, 0.1, 0.05], [0, 0, 1], 0.035, 0.1)) is None  # standing
+    pad = box_keypoints((0.0, 0.0), (0.07, 0.03, 0.003))
+    assert lying_axis(pad) is None  # elongated and horizontal, but flat: nothing to stand up
+
+
+def test_upright_mode_stands_a_lying_body_up_at_its_goal_through_the_safety_layer(arm):
+    """The plan for a lying cylinder: one pick-and-place, the grasp top-down across its axis, the place pose
+    turned 90° about the fingers' closing direction (its approach horizontal), the predicted keypoints
+    standing at the goal; every pose of it, the wrist-back pose after the retreat included, passes the
+    safety layer. Standing, the same body is planned as pick_place (a top-down place)."""
+    kin, monitor = arm
+    planner = Planner(kin, monitor, PlannerConfig(mode="upright"))
+    axis = np.array([np.cos(0.4), np.sin(0.4), 0.0])
+    lying = cylinder_keypoints([-0.05, 0.12, 0.035], axis, 0.035, 0.1)
+    standing_goal = cylinder_keypoints([-0.1, -0.1, 0.05], [0, 0, 1], 0.035, 0.1)
+    uv, _ = project(standing_goal, K_REF, T_REF)
+    cost = ReprojectionCost(K_REF, T_REF, uv, np.ones(len(uv)))
+    res = planner.plan(lying, np.ones(len(lying), int), cost, HOME_Q)
+    assert res.status == "action" and res.action_type == ACTION_PICK_PLACE, res.reason
+    assert any("stood up" in n for n in res.notes)
+    _, grasp, place = decode_action(res.actions[0], kin.mount)
+    assert grasp[2, 2] < -0.99  # top-down
+    assert abs(grasp[:3, 1] @ axis) < 0.12  # the fingers close across the body's axis (within 7°: its estimate)
+    assert abs(place[2, 2]) < 0.05  # turned: the approach is horizontal
+    moved = res.predicted_points[0]
+    assert np.ptp(moved[:, 2]) == pytest.approx(0.1, abs=0.015) and moved[:, 2].min() > -0.005  # standing on end
+    np.testing.assert_allclose(moved.mean(0)[:2], [-0.1, -0.1], atol=0.02)
+    poses = planner.pick_place_poses(grasp, place)
+    assert len(poses) == 7 and poses[-1][2, 2] < -0.99  # the wrist turned back to top-down above the retreat
+    assert_safe(kin, monitor, res, planner)
+    upright = planner.plan(standing_goal + [0.15, 0.2, 0.0], np.ones(len(lying), int), cost, HOME_Q)
+    assert upright.status == "action" and not any("stood up" in n for n in upright.notes)
+    _, _, place2 = decode_action(upright.actions[0], kin.mount)
+    assert place2[2, 2] < -0.99 and len(planner.pick_place_poses(*decode_action(upright.actions[0], kin.mount)[1:])) == 6
+
+
+def test_upright_mode_refuses_a_lying_body_it_cannot_grasp_and_names_why(arm):
+    kin, monitor = arm
+    planner = Planner(kin, monitor, PlannerConfig(mode="upright"))
+    wide = cylinder_keypoints([0.0, 0.1, 0.06], [1.0, 0, 0], 0.06, 0.2)  # 12 cm across: wider than the stroke
+    uv, _ = project(wide + [0, -0.2, 0], K_REF, T_REF)
+    res = planner.plan(wide, np.ones(len(wide), int), ReprojectionCost(K_REF, T_REF, uv, np.ones(len(uv))), HOME_Q)
+    assert res.status == "refused" and res.reason.startswith("no lying instance can be stood up: instance 1: no grasp")

@@ -93,6 +93,13 @@ def lying_axis(pts: np.ndarray, table_z_m: float = 0.0, max_axis_z: float = 0.5,
     axis = np.linalg.svd(pts - pts.mean(0), full_matrices=False)[2][0]
     if abs(axis[2]) >= max_axis_z:
         return None
+    # The direction from the top ridge (the keypoints within 8 mm of the highest: a line along a lying round
+    # body), where it holds enough points: the principal axis of the whole body tilts towards its width.
+    top = pts[pts[:, 2] >= pts[:, 2].max() - 0.008, :2]
+    if len(top) >= 5:
+        _, sv, vt = np.linalg.svd(top - top.mean(0), full_matrices=False)
+        if sv[0] > 1.5 * sv[1]:
+            axis = np.array([vt[0][0], vt[0][1], 0.0])
     flat = np.array([axis[0], axis[1], 0.0])
     return flat / np.linalg.norm(flat)
 

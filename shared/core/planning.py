@@ -694,6 +694,12 @@ class Planner:
                 reasons.append(f"instance {k}: no grasp ({g.reason})")
                 continue
             centre, length = lying_centre(pts, axis, table_z)
+            # Held by a thin slice near its top the body slips out when the wrist turns: the fingertips go no
+            # higher than half its radius above its widest line (there the pads span 87% of its width).
+            radius = centre[2] - table_z
+            if g.pose[2, 3] - self.tip_below_tcp_m > centre[2] + 0.5 * radius:
+                reasons.append(f"instance {k}: no grasp (the fingertips would stay high above its widest line)")
+                continue
             sub = cost_fn.subset(sel)
             w = np.asarray(sub.weights, float)
             if w.sum() <= 0:

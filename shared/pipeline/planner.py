@@ -448,7 +448,11 @@ class ClosedLoop:
                      Step("pose", "descend_place", base(place), contact=True),
                      Step("gripper", "release", opening_m=opening),
                      Step("pose", "retreat", base(retreat), contact=True)]
-            steps += [Step("pose", "wrist back", base(p)) for p in poses[6:]]  # after standing an instance up
+            if len(poses) > 6:  # after standing an instance up: the wrist turned back in joint space (a line
+                # that turns the wrist by 90° runs slowly near the wrist's singularity), as the planner checked it
+                sols = plan.joint_solutions[0] if plan.joint_solutions else []
+                steps.append(Step("joints", "wrist back", joints=np.asarray(sols[6], float)) if len(sols) > 6
+                             else Step("pose", "wrist back", base(poses[6])))
         else:
             approach, start, end, retreat = self.planner.push_poses(first, second)
             steps = [Step("gripper", "close", opening_m=CLOSED_M), Step("pose", "approach", base(approach)),
