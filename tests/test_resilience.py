@@ -168,14 +168,20 @@ class Rig:
         tracks = self.hub.record(keys.tracks(self.rig), Track)
         stamp = time.time_ns()
         self.hub.bus.publish(keys.keypoints(self.rig), _keypoints(views, segs, stamp, self.rig))
-        time.sleep(0.3)
-        for msg in _frames(views, stamp, 1, self.rig).values():
-            self.hub.bus.publish(keys.rgbd(self.rig, msg.camera_id), msg)
-            # The pool's maps, here each image's colour at full resolution: what the keypoints carry.
-            self.hub.bus.publish(keys.features(self.rig, msg.camera_id), FeatureMap(
-                rig=self.rig, seq=1, stamp_ns=stamp, camera_id=msg.camera_id, frame_seq=1, backend="color",
-                feats=(np.asarray(msg.color, np.float32) / 255.0).astype(np.float16)))
-        assert wait_for(lambda: len(tracks) >= 1, 20), self.hub.errors_from("tracker")
+        # A frame set, again with a fresh capture stamp until a track comes: on a loaded host the first set
+        # can reach the tracker before the keypoints it is tracked from.
+        deadline, seq = time.monotonic() + 20, 0
+        while not tracks and time.monotonic() < deadline:
+            seq += 1
+            set_stamp = stamp if seq == 1 else time.time_ns()  # a new capture each time
+            for msg in _frames(views, set_stamp, seq, self.rig).values():
+                self.hub.bus.publish(keys.rgbd(self.rig, msg.camera_id), msg)
+                # The pool's maps, here each image's colour at full resolution: what the keypoints carry.
+                self.hub.bus.publish(keys.features(self.rig, msg.camera_id), FeatureMap(
+                    rig=self.rig, seq=seq, stamp_ns=set_stamp, camera_id=msg.camera_id, frame_seq=seq,
+                    backend="color", feats=(np.asarray(msg.color, np.float32) / 255.0).astype(np.float16)))
+            wait_for(lambda: len(tracks) >= 1, 2)
+        assert tracks, self.hub.errors_from("tracker")
 
     def _good_planner(self):
         statuses = self.hub.record(keys.loop_status(self.rig), LoopStatus, history=True)
