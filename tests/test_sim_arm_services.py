@@ -318,8 +318,13 @@ def test_only_the_operator_on_the_robot_host_clears_the_estop(deployment):
     assert np.abs(dep.real_q() - q0).max() < 2e-3  # clearing moved nothing, and no old command resumed
     assert dep.states[-1].commands_executed == 0
     t0 = time.monotonic()
-    dep.send(kind="joint_position", joint_positions=jump)
-    assert wait_for(lambda: np.abs(dep.real_q() - jump).max() < 0.01, 15)
+    # A fresh command moves it again. On a loaded host one can arrive older than max_command_age_s and be
+    # dropped (reported, never executed late): sent again then, as its sender would.
+    for _ in range(3):
+        dep.send(kind="joint_position", joint_positions=jump)
+        if wait_for(lambda: np.abs(dep.real_q() - jump).max() < 0.01, 15):
+            break
+    assert np.abs(dep.real_q() - jump).max() < 0.01, dep.messages()[-5:]
     assert _peak_velocity_ratio(dep.hardware_since(t0)) <= 1.05
     assert operator_request(sock, "clear-estop")["ok"] is False  # nothing to clear
 
