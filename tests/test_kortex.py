@@ -244,19 +244,17 @@ def test_every_trajectory_ends_with_the_arm_stopped(rig, kin, execution):
         assert rep.completed, rep.reason
         _assert_stopped_after(gen3, t0)
         assert _off(gen3, goal) < 0.011  # where the plan ends
-    # A stopped motion ends stopped too.
-    ticks = [0]
-
+    # A stopped motion ends stopped too. The stop comes once the arm is a third of the way (by where the arm is,
+    # not by how many control ticks passed: on a loaded host a tick lasts longer and the arm goes further).
     def stop_midway():
-        ticks[0] += 1
-        return "stop commanded" if ticks[0] == 35 else None
+        return "stop commanded" if _off(gen3, q0) >= 0.05 else None
 
     t0 = gen3.clock()
     rep = ctl.move_joints(goals[0], speed_scale=0.6, interrupt=stop_midway)
     assert not rep.completed and rep.reason == "stop commanded"
     _assert_stopped_after(gen3, t0)
     moved = _off(gen3, q0)
-    assert 0.01 < moved < 0.14, moved  # stopped on the way
+    assert 0.05 <= moved < 0.14, moved  # stopped on the way, short of the goal's 0.15
 
 
 @pytest.mark.parametrize("execution", ["trajectory", "speeds"])
