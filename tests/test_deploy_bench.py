@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from shared.bench.common import baseline_fused_features, measure
+from shared.bench.common import baseline_fused_features
 from shared.cli import build_parser
 from shared.manifests import manifests
 from shared.core.fusion import DescriptorField

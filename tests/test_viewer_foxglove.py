@@ -290,7 +290,7 @@ def test_the_live_foxglove_view_serves_the_bus_read_only_on_loopback(tmp_path):
     from shared.bus import Bus
     from shared.config import BusConfig
     from shared.viewer import ViewerServiceConfig
-    from tests.conftest import free_port, wait_for, wait_subscribed
+    from tests.conftest import free_port, wait_subscribed
     from tests.test_viewer import RIG, messages
 
     port, ws_port = free_port(), free_port()
