@@ -330,3 +330,74 @@ def test_the_arm_service_stops_through_the_same_path_and_keeps_serving(kin, tmp_
     finally:
         service.close()  # the link is still dead: closing halts the arm instead of raising
     assert arm.halts >= 2
+
+
+# -- a motion ends where it was sent, not where the arm lags behind it ------------------------------------------
+class LaggingArm(ScriptedArm):
+    """Each joint follows its target as a first-order lag of `tau_s`, as a position-controlled arm trails its
+    stream: when the last sample goes out, the arm is still behind it."""
+
+    def __init__(self, q0, tau_s=0.08):
+        super().__init__(q0)
+        self.target, self.tau_s, self.dq = self.q.copy(), tau_s, np.zeros(7)
+
+    def send_joint_target(self, q_rad) -> None:
+        self.sent.append(np.array(q_rad, dtype=float))
+        self.target = self.sent[-1]
+
+    def read(self) -> MeasuredState:
+        self.reads += 1
+        return MeasuredState(self.q.copy(), self.dq.copy(), 0.0, self.t)
+
+    def advance(self, dt_s: float) -> None:
+        n = max(1, int(round(dt_s / 0.001)))
+        for _ in range(n):
+            self.dq = (self.target - self.q) / self.tau_s
+            self.q = self.q + self.dq * dt_s / n
+        self.t += dt_s
+
+
+def _lagging(kin, **limits):
+    arm = LaggingArm(HOME)
+    return arm, ArmController(arm, kin, SafetyLimits(**limits), clock=lambda: arm.t)
+
+
+def test_a_streamed_motion_is_done_when_the_arm_has_arrived_not_when_the_last_sample_went_out(kin):
+    goal = HOME + np.array([0.3, -0.1, 0.2, 0.15, 0.0, 0.1, -0.2])
+    arm, ctl = _lagging(kin)
+    rep = ctl.move_joints(goal, 0.5)
+    assert rep.completed, rep.reason
+    assert np.abs(arm.q - goal).max() <= ctl.limits.settle_tolerance_rad
+    # Without the settling the same motion ends with the arm still trailing its last target by far more.
+    arm, ctl = _lagging(kin, settle_timeout_s=0.0)
+    assert ctl.move_joints(goal, 0.5).completed
+    assert np.abs(arm.q - goal).max() > 3 * ctl.limits.settle_tolerance_rad
+
+
+def test_settling_keeps_every_tick_check_and_ends_on_its_timeout(kin):
+    goal = HOME + np.array([0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # An e-stop while the arm settles ends the motion as a stop, not as done.
+    arm, ctl = _lagging(kin)
+    n_stream = len(joint_move(HOME, goal, ctl.safety.velocity_limits, np.full(7, ctl.limits.acceleration_rad_s2),
+                              speed_scale=0.5).q_rad)
+    ticks = [0]
+
+    def on_tick(_state):
+        ticks[0] += 1
+        if ticks[0] == n_stream + 2:
+            ctl.engage_estop("operator", "test")
+
+    rep = ctl.move_joints(goal, 0.5, on_tick=on_tick)
+    assert not rep.completed and rep.reason.startswith("e-stop")
+    assert ticks[0] > n_stream  # it was the settling that heard it
+    # An arm that never gets there (a lag far slower than the timeout) does not hold the motion up for ever.
+    arm, ctl = _lagging(kin, settle_timeout_s=0.3)
+    arm.tau_s = 50.0
+    t0 = arm.t
+    rep = ctl.move_joints(goal, 0.5)
+    assert rep.completed
+    streamed = arm.t - t0
+    arm2, ctl2 = _lagging(kin, settle_timeout_s=0.0)
+    arm2.tau_s = 50.0
+    ctl2.move_joints(goal, 0.5)
+    assert 0.25 <= streamed - arm2.t <= 0.35

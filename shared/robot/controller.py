@@ -165,29 +165,60 @@ class ArmController:
         try:
             self.watchdog.feed()
             for k in range(1, len(traj.q_rad)):
-                reason = interrupt() if interrupt is not None else None
-                if self.watchdog.expired():
-                    reason = f"watchdog: control loop stalled for more than {self.watchdog.timeout_s:.2f} s"
-                state = self.measure()
-                if self.clock() - self._state_fresh_at > self.limits.state_timeout_s:
-                    reason = f"no new arm state for more than {self.limits.state_timeout_s:.2f} s"
-                if on_tick is not None:
-                    on_tick(state)
-                if self.estop.engaged:
-                    reason = f"e-stop: {self.estop.reason}"
+                reason, _ = self._tick(interrupt, on_tick)
                 if reason:
                     self.stop(reason)
                     return ExecutionReport(False, reason, k)
                 self._send(traj.q_rad[k])
                 self.watchdog.feed()
                 self.backend.advance(float(dts[k - 1]))
-            return ExecutionReport(True, "done", len(traj.q_rad))
+            reason, ticks = self._settle(traj.q_rad[-1], float(dts.min()) if len(dts) else 0.01, interrupt, on_tick)
+            if reason:
+                self.stop(reason)
+                return ExecutionReport(False, reason, len(traj.q_rad) + ticks)
+            return ExecutionReport(True, "done", len(traj.q_rad) + ticks)
         except BaseException as exc:
             self._stop_after(exc)
             raise
         finally:
             self.moving = False
             self.watchdog.disarm()
+
+    def _tick(self, interrupt, on_tick) -> tuple[str, MeasuredState]:
+        """One control tick's checks while streaming: (why to stop, "" when none; the measured state)."""
+        reason = interrupt() if interrupt is not None else None
+        if self.watchdog.expired():
+            reason = f"watchdog: control loop stalled for more than {self.watchdog.timeout_s:.2f} s"
+        state = self.measure()
+        if self.clock() - self._state_fresh_at > self.limits.state_timeout_s:
+            reason = f"no new arm state for more than {self.limits.state_timeout_s:.2f} s"
+        if on_tick is not None:
+            on_tick(state)
+        if self.estop.engaged:
+            reason = f"e-stop: {self.estop.reason}"
+        return reason or "", state
+
+    def _settle(self, q_end: np.ndarray, period_s: float, interrupt, on_tick) -> tuple[str, int]:
+        """After a streamed trajectory's last sample: that target held, with every tick's checks, until the
+        arm is within settle_tolerance_rad of it and nearly still, for at most settle_timeout_s. The arm lags
+        its stream (a few millimetres at the TCP when the last sample goes out): a motion reported done before
+        it arrives has the fingers close, or open, that far from where the plan put them. Returns (why to
+        stop, "" when none; ticks spent)."""
+        tol, timeout = self.limits.settle_tolerance_rad, self.limits.settle_timeout_s
+        deadline, ticks = self.clock() + timeout, 0
+        while True:
+            reason, state = self._tick(interrupt, on_tick)
+            if reason:
+                return reason, ticks
+            off = float(np.abs(np.asarray(state.q_rad) - q_end).max())
+            if off <= tol and float(np.abs(np.asarray(state.dq_rad_s)).max()) <= 10 * tol:
+                return "", ticks
+            if self.clock() >= deadline:
+                log.debug("motion done %.4f rad from its target after %.2f s of settling", off, timeout)
+                return "", ticks
+            self.watchdog.feed()
+            self.backend.advance(period_s)
+            ticks += 1
 
     def _stop_after(self, exc: BaseException) -> None:
         """Stop the arm after an exception in a motion."""

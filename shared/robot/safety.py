@@ -57,6 +57,10 @@ class SafetyLimits:
     # that were delayed and arrive together in a burst then count the time they really span.
     state_window_s: float = 0.05
     max_tracking_error_rad: float = 0.35  # measured vs commanded (the arm lags ~0.25 s at full speed)
+    # A streamed motion ends when every joint is this close to its last target and nearly still (at most
+    # 10× this per second), or this long after its last sample: 1 mrad is ~0.7 mm at the TCP at full reach.
+    settle_tolerance_rad: float = 0.001
+    settle_timeout_s: float = 1.0
 
     def validate(self) -> None:
         lo, hi = np.asarray(self.workspace_min_m, float), np.asarray(self.workspace_max_m, float)
@@ -68,10 +72,12 @@ class SafetyLimits:
                 raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)}")
         for name in ("acceleration_rad_s2", "watchdog_timeout_s", "state_timeout_s", "max_motion_duration_s",
                      "position_tolerance_rad",
-                     "interpolation_step_rad", "state_velocity_margin", "max_tracking_error_rad"):
+                     "interpolation_step_rad", "settle_tolerance_rad", "state_velocity_margin", "max_tracking_error_rad"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive, got {value}")
+        if not 0 <= self.settle_timeout_s <= 10:
+            raise ValueError(f"settle_timeout_s must be in [0, 10] s, got {self.settle_timeout_s}")
         if self.table_clearance_m < 0 or self.state_slack_rad < 0 or not 0 <= self.state_window_s <= 1:
             raise ValueError("table_clearance_m and state_slack_rad must be ≥ 0, state_window_s in [0, 1]")
 
