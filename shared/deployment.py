@@ -457,6 +457,9 @@ def up(path: str | Path, log_dir: str | None = None, port: int | None = None, se
         out(f"episode {f.task} (seed {f.episode_seed}) ended: loop {f.loop_state} after {f.actions_executed} "
             f"actions{f' ({f.reason})' if f.reason else ''}")
         out(f"final IoU {f.iou:.3f} (start {f.iou_start:.3f}) after {time.monotonic() - t0:.0f} s")
+        if f.objects and f.object_iou is not None:
+            out("per object: " + ", ".join(f"{n} {v:.3f}" for n, v in zip(f.objects, f.object_iou))
+                + f"; left where they were: {', '.join(f.set_aside) or 'none'}")
         out(f"logs: {sup.log_dir}/")
         return 0
     if episode and not code:

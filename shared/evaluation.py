@@ -98,8 +98,9 @@ class EpisodeResult:
     # debris: the fraction of pieces inside the goal pile's region at the start and the end (in process)
     inside_start: float | None = None
     inside_final: float | None = None
-    # in process: the objects the loop left where they were (set aside), with their final mask IoU to the goal
+    # the objects the loop left where they were (set aside), with their final mask IoU to the goal
     set_aside: dict = field(default_factory=dict)
+    object_iou: dict = field(default_factory=dict)  # each scored object's final mask IoU to its goal
     mode: str = "in-process"  # or services
 
 
@@ -240,9 +241,12 @@ def _services_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Episo
         raise RuntimeError(f"{task} seed {seed}: the deployment did not finish its episode (exit {code}); "
                            f"logs in {logs}/")
     f = outcome[-1]
+    per = dict(zip(f.objects, f.object_iou if f.object_iou is not None else []))
     return EpisodeResult(task, seed, style, method, float(f.iou_start), float(f.iou), f.iou >= cfg.success_iou,
                          int(f.actions_executed), notes=[f.reason] if f.reason else [],
-                         seconds=round(time.monotonic() - t0, 1), loop=f.loop_state, mode="services")
+                         seconds=round(time.monotonic() - t0, 1), loop=f.loop_state, mode="services",
+                         set_aside={n: round(float(per[n]), 3) for n in f.set_aside if n in per},
+                         object_iou={n: round(float(v), 3) for n, v in per.items()})
 
 
 def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> EpisodeResult:
@@ -302,8 +306,9 @@ def _in_process_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Epi
             result.inside_start, result.inside_final = inside_start, pieces_inside(world, ep)
         final_seg = world.render("reference", noise=False).seg
         by_id = {o.instance: o.name for o in world.objects}
-        result.set_aside = {by_id[i]: round(mask_iou(goal.seg == i, final_seg == i), 3)
-                            for i in sorted(loop.set_aside) if i in by_id}
+        result.object_iou = {n: round(mask_iou(goal.seg == ids[n], final_seg == ids[n]), 3) for n in ep.scored}
+        result.set_aside = {by_id[i]: result.object_iou[by_id[i]] for i in sorted(loop.set_aside)
+                            if by_id.get(i) in result.object_iou}
         if io.tracks and model is not None and model.objective == "keypoints":
             first = io.tracks[0]
             names = _instance_objects(first, looks[first.stamp_ns]["views"], world)

@@ -454,8 +454,9 @@ LOOP_FINAL = ("done", "refused", "limit", "failed")
 @dataclass
 class LoopStatus(Message):
     """Where the closed loop stands, from the planner: `state` one of LOOP_STATES (the last four end the
-    episode), `actions_executed` of at most `max_actions`, the Eq. 10 cost now (px², RMS `rms_px`), and why
-    (`reason`)."""
+    episode), `actions_executed` of at most `max_actions`, the Eq. 10 cost now (px², RMS `rms_px`), why
+    (`reason`), and the instances it has left where they are (`set_aside`: their goal ids, the goal's
+    label_map values, or without goal masks their producer ids)."""
 
     TYPE: ClassVar[str] = "loop_status"
     state: str = "waiting"
@@ -464,6 +465,7 @@ class LoopStatus(Message):
     cost_px2: float = 0.0
     rms_px: float = 0.0
     reason: str = ""
+    set_aside: np.ndarray | None = array_field(ArraySpec(("int32", "int64"), (None,), optional=True))
 
     @property
     def final(self) -> bool:
@@ -481,8 +483,9 @@ class LoopStatus(Message):
 @dataclass
 class EpisodeOutcome(Message):
     """The simulator's ground-truth score of its episode: mean IoU of the objects' masks against the goal's
-    in the reference view at the start (`iou_start`) and now (`iou`); `final` once the loop has ended
-    (`loop_state` and `reason` then say how)."""
+    in the reference view at the start (`iou_start`) and now (`iou`), per scored object (`objects`, their
+    names, and `object_iou` in the same order); `final` once the loop has ended (`loop_state` and `reason`
+    then say how, `set_aside` names the objects the loop left where they were)."""
 
     TYPE: ClassVar[str] = "episode_outcome"
     task: str = ""
@@ -493,11 +496,22 @@ class EpisodeOutcome(Message):
     loop_state: str = ""
     actions_executed: int = 0
     reason: str = ""
+    objects: list = field(default_factory=list)
+    object_iou: np.ndarray | None = array_field(ArraySpec(FLOATS, (None,), optional=True))
+    set_aside: list = field(default_factory=list)
 
     def validate(self) -> None:
         for name in ("iou_start", "iou"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise MessageError(name, f"an IoU lies in [0, 1], got {getattr(self, name)}")
+        n = 0 if self.object_iou is None else len(self.object_iou)
+        if n != len(self.objects):
+            raise MessageError("object_iou", f"one IoU per object: {len(self.objects)} objects, {n} IoUs")
+        if n and not ((self.object_iou >= 0.0) & (self.object_iou <= 1.0)).all():
+            raise MessageError("object_iou", "an IoU lies in [0, 1]")
+        if not set(self.set_aside) <= set(self.objects):
+            raise MessageError("set_aside", f"names objects that are not scored: "
+                                            f"{sorted(set(self.set_aside) - set(self.objects))}")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

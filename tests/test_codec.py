@@ -63,9 +63,10 @@ def sample_messages():
         Goal(**hdr, labels=["mug"], image=np.zeros((6, 8, 3), np.uint8), intrinsics=_k(6, 8),
              world_to_camera=_pose(), label_map=np.zeros((6, 8), np.int32)),
         LoopStatus(**hdr, state="executing", actions_executed=1, max_actions=3, cost_px2=100.0, rms_px=10.0,
-                   reason="action 2"),
+                   reason="action 2", set_aside=np.array([3], np.int32)),
         EpisodeOutcome(**hdr, task="rearrange", episode_seed=11, iou_start=0.1, iou=0.4, final=True,
-                       loop_state="limit", actions_executed=3, reason="3 actions executed"),
+                       loop_state="limit", actions_executed=3, reason="3 actions executed",
+                       objects=["fork_1", "box_2"], object_iou=np.array([0.75, 0.05]), set_aside=["box_2"]),
     ]
 
 
@@ -404,6 +405,15 @@ def test_new_message_fields_are_checked():
         codec.decode(codec.encode(LoopStatus(**hdr, state="sleeping")))
     with pytest.raises(MessageError, match="iou"):
         codec.decode(codec.encode(EpisodeOutcome(**hdr, iou=1.5)))
+    with pytest.raises(MessageError, match="object_iou"):
+        codec.decode(codec.encode(EpisodeOutcome(**hdr, objects=["fork_1", "box_2"], object_iou=np.array([0.5]))))
+    with pytest.raises(MessageError, match="object_iou"):
+        codec.decode(codec.encode(EpisodeOutcome(**hdr, objects=["fork_1"], object_iou=np.array([1.5]))))
+    with pytest.raises(MessageError, match="set_aside.*shoe_0"):
+        codec.decode(codec.encode(EpisodeOutcome(**hdr, objects=["fork_1"], object_iou=np.array([0.5]),
+                                                 set_aside=["shoe_0"])))
+    with pytest.raises(MessageError, match="set_aside"):
+        codec.decode(codec.encode(LoopStatus(**hdr, set_aside=np.array([0.5]))))
     with pytest.raises(MessageError, match="label_map"):
         codec.decode(codec.encode(Goal(**hdr, image=np.zeros((6, 8, 3), np.uint8), intrinsics=_k(6, 8), world_to_camera=_pose(),
                            label_map=np.zeros((5, 8), np.int32))))

@@ -50,6 +50,13 @@ def test_the_demo_deployment_completes_an_episode(tmp_path):
     final = [line for line in out.splitlines() if line.startswith("final IoU")][0]
     iou, start = float(final.split()[2]), float(final.split("(start ")[1].split(")")[0])
     assert iou >= start + 0.3, (final, out[-3000:])
+    # The sim scores each object too (the episode's IoU is their mean) and names those the loop set aside.
+    per = [line for line in out.splitlines() if line.startswith("per object: ")]
+    assert per, out[-3000:]
+    objects, aside = per[0][len("per object: "):].split("; left where they were: ")
+    values = [float(item.split()[1]) for item in objects.split(", ")]
+    assert [item.split()[0] for item in objects.split(", ")] == ["shoe_0"] and aside == "none", per
+    assert abs(sum(values) / len(values) - iou) < 2e-3, (per, final)
 
 
 def _ip(*args, check=True):

@@ -32,7 +32,7 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
                                                      depth_hole_fraction=cfg.depth_hole_fraction,
                                                      arm_base_xyz_m=tuple(cfg.arm_base_xyz_m),
                                                      arm_base_rpy_rad=tuple(cfg.arm_base_rpy_rad)))
-    from shared.sim.tasks import goal_iou
+    from shared.sim.tasks import goal_iou, mask_iou
 
     node = Node("sim", cfg.rig, cfg.bus, bus=bus)
     bus = node.bus
@@ -63,21 +63,32 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
             with lock:
                 loop_end.append(msg)
 
-    def score() -> float:
+    ids = {o.name: o.instance for o in world.objects}
+
+    def score() -> tuple[float, list]:
+        """(the episode's score, each scored object's mask IoU) in the reference view now."""
         with lock:
             snap = world.snapshot()
-        return goal_iou(world, ep, goal.seg, world.render("reference", noise=False, data=snap).seg)
+        seg = world.render("reference", noise=False, data=snap).seg
+        per = [float(np.clip(mask_iou(goal.seg == ids[n], seg == ids[n]), 0, 1)) for n in ep.scored]
+        return goal_iou(world, ep, goal.seg, seg), per
 
-    iou_start = score()
+    start = score()
+    iou_start = start[0]
     outcome_seq = [0]
 
-    def publish_outcome(iou: float, end: LoopStatus | None = None) -> None:
+    def publish_outcome(scored: tuple[float, list], end: LoopStatus | None = None) -> None:
         outcome_seq[0] += 1
+        iou, per = scored
+        names = {o.instance: o.name for o in world.objects}
+        aside = [names[int(i)] for i in (end.set_aside if end is not None and end.set_aside is not None else [])
+                 if names.get(int(i)) in ep.scored]
         msg = EpisodeOutcome(rig=cfg.rig, seq=outcome_seq[0], stamp_ns=time.time_ns(), task=cfg.task,
                              episode_seed=cfg.seed, iou_start=float(np.clip(iou_start, 0, 1)),
                              iou=float(np.clip(iou, 0, 1)), final=end is not None,
                              loop_state=end.state if end else "", actions_executed=end.actions_executed if end else 0,
-                             reason=end.reason[:2000] if end else "")
+                             reason=end.reason[:2000] if end else "", objects=list(ep.scored), object_iou=np.asarray(per, float),
+                             set_aside=aside)
         bus.publish_latched(keys.episode(cfg.rig), msg)
         log.info("episode %s seed %d: IoU %.3f (start %.3f)%s", cfg.task, cfg.seed, iou, iou_start,
                  f", final after the loop ended {end.state}" if end else "")
@@ -87,7 +98,7 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
     node.ready()
     names = {o.instance: o.category for o in world.objects}
     bus.publish_latched(keys.goal(cfg.rig), goal_message(cfg.rig, world, goal, time.time_ns()))
-    publish_outcome(iou_start)
+    publish_outcome(start)
     period = world.cfg.control_period_s
     halt = threading.Event()  # physics ends with the service, or when its frames are all out
 
