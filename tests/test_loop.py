@@ -415,6 +415,60 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
         assert loop.set_aside == set()
 
 
+def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_off(monkeypatch):
+    """Instance 1 reads 2 px from its goal at the first look (within the 3 px tolerance: settled), then 5 and
+    5.5 px without moving (look-to-look noise under settled_px, 6 px: it stays settled and weighs nothing),
+    then 7 px (unsettled: it counts again). A second run: settled at 2 px, then moved by 1 cm, it counts
+    again whatever its error reads. Instance 2, 10 px off throughout, always counts."""
+    from shared.core.objective import ReprojectionCost, project
+    from shared.pipeline.planner import ClosedLoop, GoalModel, PlannerServiceConfig
+
+    track, goal, grasp, place, make_plan = _plan_and_inputs()
+    pts = np.concatenate([track.points, track.points + [0.0, 0.12, 0.0]])
+    track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
+                                transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
+                                feats=np.concatenate([track.feats] * 2), source_instance_ids=np.array([5, 7], np.int32))
+    label_map = np.full((48, 64), 5, np.int32)
+    label_map[:, 32:] = 7
+    goal = dataclasses.replace(goal, label_map=label_map)
+
+    def run(first_px: list, move_at: int | None = None, settled_px: float = 6.0):
+        reads = iter(first_px)
+
+        def px_off(self, tr, priors=None):
+            uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0]
+            inst = np.asarray(tr.instance)
+            uv[inst == 1] += [next(reads), 0.0]
+            uv[inst == 2] += [10.0, 0.0]
+            return ReprojectionCost(self.intrinsics, self.world_to_camera, uv, np.ones(len(uv)),
+                                    self.goal.image.shape[:2])
+
+        monkeypatch.setattr(GoalModel, "cost", px_off)
+        io = ScriptedIO(track, goal)
+        loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=len(first_px) - 1, settle_s=0.0,
+                                               gripper_wait_s=0.01, set_aside_after=0, settled_px=settled_px), io)
+        counted = []
+
+        def plan(points, instance, cost, q, push_only=()):
+            counted.append((cost.weights[instance == 1].max() > 0, cost.weights[instance == 2].min() > 0))
+            if move_at is not None and len(counted) == move_at:  # the next look sees instance 1 moved
+                moved = np.array(io._track.points, copy=True)
+                moved[np.asarray(io._track.instance) == 1] += [0.01, 0.0, 0.0]
+                io._track = dataclasses.replace(io._track, points=moved)
+            # The action is on instance 2 (the one far off): instance 1 is left alone.
+            return dataclasses.replace(make_plan(loop.planner), actions=loop.planner.encode(2, grasp, place)[None])
+
+        loop.planner.plan = plan
+        loop.run()
+        return counted
+
+    assert run([2.0, 5.0, 5.5, 7.0, 2.5]) == [(False, True), (False, True), (False, True), (True, True),
+                                               (False, True)]
+    assert run([2.0, 2.0, 2.0], move_at=1) == [(False, True), (True, True), (False, True)]
+    # Off (settled_px 0): what it reads is what counts, every time.
+    assert run([2.0, 5.0, 5.5], settled_px=0.0) == [(True, True)] * 3
+
+
 def test_planner_loop_pushes_an_instance_its_picks_do_not_move():
     """Every pick is carried out but the object stays where it was (the track does not move): after
     grasp_retries such picks the planner is asked to push that instance instead."""

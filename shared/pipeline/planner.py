@@ -78,6 +78,13 @@ class PlannerServiceConfig:
     # centimetre off its goal overlaps its goal mask by well under 0.8.
     set_aside_after: int = 2
     correction_px: float = 8.0
+    # An instance seen at its goal (RMS within planning's tolerance_px) counts as settled: its error no
+    # longer counts until it moves (its keypoints' centroid settled_move_m from where it settled: another
+    # action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error that
+    # wanders by a few pixels from look to look; without this a good placement is "corrected" on noise, and a
+    # correction moves it by the placement's own error. 0: off.
+    settled_px: float = 6.0
+    settled_move_m: float = 0.006
     # Picks of an instance that do not move it (its tracked centroid moves less than a third of what the plan
     # meant) before it is pushed instead; pushes of it that keep failing as often: it is set aside.
     grasp_retries: int = 2
@@ -128,6 +135,8 @@ class PlannerServiceConfig:
             raise ValueError(f"feature_weight must be ≥ 0, got {self.feature_weight}")
         if self.set_aside_after < 0 or self.correction_px <= 0:
             raise ValueError("set_aside_after must be ≥ 0 and correction_px > 0")
+        if self.settled_px < 0 or self.settled_move_m <= 0:
+            raise ValueError("settled_px must be ≥ 0 (0: off) and settled_move_m > 0")
         if self.grasp_retries < 1 or self.max_failed_actions < 1:
             raise ValueError("grasp_retries and max_failed_actions must be ≥ 1")
         if self.refine_goal_camera and not self.cameras:
@@ -393,6 +402,7 @@ class ClosedLoop:
         self._seq = self._cmd_seq = 0
         self.set_aside: set[int] = set()  # instances left where they are (goal or producer ids)
         self.push_only: set[int] = set()  # instances whose picks do not move them
+        self.settled: dict[int, np.ndarray] = {}  # instances seen at their goal → their centroid then (m)
         self._stalls: dict[int, int] = {}
         self._misses: dict[int, int] = {}  # actions that did not move an instance, since its last change of action
         self._failed_in_a_row = 0
@@ -405,7 +415,8 @@ class ClosedLoop:
         c = self.status.cost_px2 if cost is None else float(cost)
         self.status = LoopStatus(rig=self.cfg.rig, seq=self._seq, stamp_ns=self.io.now_ns(), state=state,
                                  actions_executed=self.executed, max_actions=self.max_actions, cost_px2=c,
-                                 rms_px=float(np.sqrt(max(c, 0.0))), reason=reason[:4000])
+                                 rms_px=float(np.sqrt(max(c, 0.0))), reason=reason[:4000],
+                                 set_aside=np.array(sorted(self.set_aside), np.int64))
         log.info("loop %s (%d/%d actions, RMS %.1f px)%s", state, self.executed, self.max_actions,
                  self.status.rms_px, f": {reason}" if reason else "")
         self.io.publish_status(self.status)
@@ -543,6 +554,7 @@ class ClosedLoop:
                 per = cost.instance_costs(track.points, track.instance)
                 self._log_track(track, cost, per)
                 self._judge_last_action(track, per, ident)
+                self._update_settled(track, per, ident)
                 cost = self._without_set_aside(track, cost, ident)
                 q = self.io.arm_state().joint_positions
                 push_only = {k for k, x in ident.items() if x in self.push_only}
@@ -661,13 +673,37 @@ class ClosedLoop:
                 log.info("instance %d left where it is: %d corrections did not lower its error (%.1f px)",
                          src, self._stalls[src], rms_now)
 
+    def _update_settled(self, track: Track, per: dict, ident: dict) -> None:
+        """Settle the instances at their goal now; unsettle the ones that moved, read above settled_px, or
+        the last action acted on (see PlannerServiceConfig.settled_px)."""
+        cfg = self.cfg
+        if cfg.settled_px <= 0:
+            return
+        tol = self.planner.cfg.tolerance_px
+        for k, x in ident.items():
+            sel = np.asarray(track.instance) == k
+            if not sel.any() or k not in per:
+                continue
+            centroid = np.asarray(track.points, float)[sel].mean(0)
+            rms = float(np.sqrt(per[k][0]))
+            if x in self.settled:
+                moved = float(np.linalg.norm(centroid[:2] - self.settled[x][:2]))
+                if moved > cfg.settled_move_m or rms > cfg.settled_px:
+                    del self.settled[x]
+                    log.info("instance %d no longer settled: %s", x, f"moved {1000 * moved:.0f} mm"
+                             if moved > cfg.settled_move_m else f"its error reads {rms:.1f} px")
+            elif rms <= tol and per[k][1] > 0:
+                self.settled[x] = centroid
+                log.info("instance %d settled at its goal (%.1f px)", x, rms)
+
     def _without_set_aside(self, track: Track, cost, ident: dict):
-        """The cost with the instances set aside weighing nothing."""
-        if not self.set_aside:
+        """The cost with the instances set aside, and those settled at their goal, weighing nothing."""
+        quiet = self.set_aside | set(self.settled)
+        if not quiet:
             return cost
         weights = np.array(cost.weights, np.float64, copy=True)
         for k, x in ident.items():
-            if x in self.set_aside:
+            if x in quiet:
                 weights[np.asarray(track.instance) == k] = 0.0
         return cost.with_weights(weights)
     def _refine_camera(self, model: GoalModel, track: Track) -> None:
