@@ -68,6 +68,16 @@ parameters:
       a correction) whose corrections do not lower its error by a fifth set_aside_after times is left where it is (its
       error no longer counts); 0: never. Farther off it is corrected again, whatever the last correction did: an object
       a centimetre off its goal overlaps its goal mask by well under 0.8.'}
+  settled_px: {type: float, default: 6.0, about: 'An instance seen at its goal (RMS within planning''s tolerance_px) counts
+      as settled: its error no longer counts until it moves (its keypoints'' centroid settled_move_m from where it settled:
+      another action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error that wanders
+      by a few pixels from look to look; without this a good placement is "corrected" on noise, and a correction moves
+      it by the placement''s own error. 0: off.'}
+  settled_move_m: {type: float, default: 0.006, about: 'An instance seen at its goal (RMS within planning''s tolerance_px)
+      counts as settled: its error no longer counts until it moves (its keypoints'' centroid settled_move_m from where
+      it settled: another action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error
+      that wanders by a few pixels from look to look; without this a good placement is "corrected" on noise, and a correction
+      moves it by the placement''s own error. 0: off.'}
   grasp_retries: {type: int, default: 2, about: 'Picks of an instance that do not move it (its tracked centroid moves
       less than a third of what the plan meant) before it is pushed instead; pushes of it that keep failing as often:
       it is set aside.'}
