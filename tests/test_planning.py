@@ -461,6 +461,27 @@ def test_grasps_close_across_the_part_between_the_fingers(arm):
     assert g.pose is None and "wider than the gripper" in g.reason
 
 
+def test_a_part_taller_than_the_rest_is_held_by_its_middle_not_by_its_end_near_the_centre_of_mass(arm):
+    """A shoe as the simulator builds them: a sole wider than the gripper opens, a low heel behind and a tall
+    toe box in front. Its centre of mass lies between them, where the fingers would hold the toe box's
+    rounded end and the shoe pivots in them as it is lifted; the grasp is in the middle of the toe box."""
+    kin, monitor = arm
+    planner = Planner(kin, monitor)
+    sole = box_keypoints((0.0, 0.1), (0.13, 0.044, 0.012), 300)
+    heel = box_keypoints((-0.06, 0.1), (0.06, 0.04, 0.013), 200, 1) + [0, 0, 0.024]
+    toe = box_keypoints((0.09, 0.1), (0.05, 0.035, 0.029), 200, 2) + [0, 0, 0.024]
+    pts = np.vstack([sole, heel, toe])
+    g = planner.plan_grasp(pts)
+    assert g.pose is not None, g.reason
+    assert 0.065 <= g.pose[0, 3] <= 0.115, g.pose[:3, 3]  # the toe box spans 0.04 … 0.14
+    assert g.pose[2, 3] - planner.tip_below_tcp_m >= 0.024 - 1e-9  # the fingertips above the sole
+    # Without the rule (the tall part "spans" the whole length) the search starts at the centre of mass, which
+    # lies outside the toe box's middle.
+    planner_com = Planner(kin, monitor, PlannerConfig(tall_part_fraction=0.0))
+    com = planner_com.plan_grasp(pts)
+    assert com.pose is not None and com.pose[0, 3] < 0.065, com.pose[:3, 3]
+
+
 def test_fingers_keep_clear_of_neighbours(arm):
     kin, monitor = arm
     planner = Planner(kin, monitor)

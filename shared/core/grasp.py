@@ -166,6 +166,15 @@ class GraspPlanner:
         yaw = float(math.atan2(major[1], major[0]))
         across_axis = np.array([-major[1], major[0]])
         along = (xy - centre) @ major
+        # A part distinctly taller than the rest (a shoe's toe box above its sole and heel) is where the
+        # fingers hold it along a straight side; near the centre of mass they may hold the rounded end of that
+        # part, and it pivots about the two points they touch (measured: a shoe turned 13° as it was lifted
+        # there, 1-3° held by the middle of its toe box). The search starts from the middle of the tall part.
+        tall = height >= height.max() - max(0.2 * height.max(), c.tall_part_m)
+        lo, hi = float(along[tall].min()), float(along[tall].max())
+        if hi - lo < c.tall_part_fraction * float(np.ptp(along)):
+            centre = centre + major * (lo + hi) / 2
+            along = (xy - centre) @ major
         across = (xy - centre) @ across_axis
         z_min = self.table_z_m + self.tip_below_tcp_m + c.fingertip_clearance_m
         limit = self.stroke_m - c.grip_margin_m

@@ -107,6 +107,10 @@ class PlannerConfig:
     grasp_step_m: float = 0.004  # the fingertips are raised in these steps while the part is too wide ...
     min_contact_m: float = 0.008  # ... keeping at least this much of the part between the fingers
     grasp_offsets_m: tuple = (0.0, 0.01, -0.01, 0.02, -0.02, 0.035, -0.035, 0.05, -0.05, 0.07, -0.07)
+    # ... from the middle of the part within tall_part_m (or a fifth of its height) of its top, where that part
+    # spans less than tall_part_fraction of the instance's length; else from its centre of mass
+    tall_part_m: float = 0.01
+    tall_part_fraction: float = 0.6
     approach_m: float = 0.1
     lift_m: float = 0.12
     place_clearance_m: float = 0.01  # a placed instance keeps this far from the others (xy)
