@@ -22,7 +22,7 @@ x-d3f: &d3f
     MUJOCO_GL: egl
     D3F_SET: "bus.zenoh_config_file=deploy/zenoh/${D3F_CLIENT_CONFIG:-client-tls.json5};bus.auth=tls;bus.tls_dir=/certs"
   healthcheck: &health
-    test: ["CMD", "python", "-m", "shared.operations", "health", "--self"]
+    test: ["CMD", "python", "-m", "shared.apps.operations", "health", "--self"]
     interval: 30s
     timeout: 20s
     start_period: 120s                     # model loading and the first frames

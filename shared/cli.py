@@ -1,5 +1,5 @@
 """`d3f`: the command line of the project. Each command group registers its subcommands with their handlers
-(`shared/commands/`, and `shared/operations.py` for the operator's bus and credential commands); this module
+(`shared/apps/commands/`, and `shared/apps/operations.py` for the operator's bus and credential commands); this module
 only assembles them, sets up logging and the headless renderer, and turns a bad input into exit status 2."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import argparse
 import logging
 import sys
 
-from shared import operations
-from shared.commands import deploy, evaluate, field, recording
+from shared.apps import operations
+from shared.apps.commands import deploy, evaluate, field, recording
 
 # In the order `d3f --help` lists them.
 GROUPS = (field, deploy, evaluate, recording, operations)

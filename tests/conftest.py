@@ -141,7 +141,7 @@ def recorded_push_episode(tmp_path_factory):
     recorded as the services would have put it on the bus (`d3f eval --record`): (EpisodeResult, the .mcap).
     Once per run: tests/test_evaluation.py scores it, tests/test_viewer_foxglove.py reads its recording (named to
     come after it, so that its worker finds the episode made rather than waits for it)."""
-    from shared import evaluation
+    from shared.apps import evaluation
 
     folder = tmp_path_factory.getbasetemp().parent / "recorded-episodes"
 

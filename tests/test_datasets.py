@@ -93,7 +93,7 @@ def test_7scenes_bad_pose(tmp_path, seven_scenes):
 @pytest.mark.realdata
 def test_7scenes_fusion_reprojects_into_a_fifth_frame(seven_scenes):
     """Fuse 4 real frames; their surface points, re-projected into a fifth frame, match its depth."""
-    from shared.workflows import surface_points
+    from shared.apps.workflows import surface_points
 
     views = load_7scenes_frames(seven_scenes, [0, 20, 40, 60])
     fifth = load_7scenes_frames(seven_scenes, [30])[0]

@@ -10,9 +10,9 @@ import pytest
 import torch
 import yaml
 
-from shared.bench.common import baseline_fused_features
+from shared.apps.bench.common import baseline_fused_features
 from shared.cli import build_parser
-from shared.manifests import manifests
+from shared.apps.manifests import manifests
 from shared.core.fusion import DescriptorField
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,7 +95,7 @@ def test_readme_opens_with_the_setup_commands():
 def test_baseline_of_the_benchmark_equals_the_project_path(synth_scene):
     _, views, _ = synth_scene
     maps = [torch.randn(12, 16, 24) for _ in views]
-    from shared.bench.common import query_points
+    from shared.apps.bench.common import query_points
 
     pts = query_points(views, 3000)
     band = _band_points(views, 200)
@@ -145,7 +145,7 @@ def test_measure_reports_time_and_memory():
     """`measure` as `d3f bench` runs it: in a process of its own. In a test worker another test's leftover
     thread (a session's, a supervisor's) can free memory while the array is resident, which hides it from the
     high-water mark; `make bench` has no such neighbours."""
-    code = ("import json, numpy as np; from shared.bench.common import measure; "
+    code = ("import json, numpy as np; from shared.apps.bench.common import measure; "
             "s, p, o = measure(lambda: np.ones(20_000_000).sum(), repeats=3); "
             "print(json.dumps([s, p, float(o)]))")
     run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -157,7 +157,7 @@ def test_measure_reports_time_and_memory():
 
 
 def test_descriptor_benchmark_skips_without_data(tmp_path, capsys):
-    from shared import bench
+    from shared.apps import bench
 
     results = bench.run("descriptor", data=str(tmp_path / "absent"))
     assert "absent" in results["descriptor"]["skipped"]
@@ -171,7 +171,7 @@ def test_descriptor_benchmark_on_7scenes(seven_scenes, seven_scenes_descriptors,
     """The quick suite (every 8th pair): daisy and classical on the same pairs, with their ratios. The
     evaluation itself is the one the session already ran with these very arguments (the DAISY correspondence
     test reads it too); any other call runs for real."""
-    from shared import bench
+    from shared.apps import bench
     from shared.perception import descriptor_eval
     from tests.conftest import QUICK_DESCRIPTOR_EVAL as Q
 
@@ -210,7 +210,7 @@ def test_gpu_benchmark_says_plainly_there_is_no_gpu_and_succeeds(capsys):
 
 
 def test_keypoint_agreement_measures_distance_to_the_box_paths_accepted_points():
-    from shared.bench.fusion_set import keypoint_agreement
+    from shared.apps.bench.fusion_set import keypoint_agreement
     from shared.core.keypoints import KeypointResult
 
     rng = np.random.default_rng(0)

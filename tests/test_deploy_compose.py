@@ -15,10 +15,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from shared import operations
+from shared.apps import operations
 from shared.cli import build_parser
 from shared.config import load
-from shared.manifests import manifests
+from shared.apps.manifests import manifests
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
@@ -131,7 +131,7 @@ def test_every_service_is_a_d3f_entry_point_whose_config_loads(compose, name, mo
     if args.command == "certs":
         return
     health = svc["healthcheck"]["test"]
-    assert health == ["CMD", "python", "-m", "shared.operations", "health", "--self"]
+    assert health == ["CMD", "python", "-m", "shared.apps.operations", "health", "--self"]
     assert build_parser().parse_args(health[4:]).command == "health"  # what `d3f health` accepts, too
     assert args.command == "service"
     sub = args.args

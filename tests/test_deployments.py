@@ -163,7 +163,7 @@ def test_the_demo_deployment_completes_an_episode_across_two_hosts_over_tls(two_
     service is a client of the router under its own identity; the episode runs to its end (the sim's final
     EpisodeOutcome, as `d3f up --episode` reads it), here once the planner has carried out one action (its
     limit, set to 1: every message of an action has crossed the secured router by then)."""
-    from shared.deployment import Supervisor, load_deployment
+    from shared.apps.deployment import Supervisor, load_deployment
 
     h = two_hosts
     dep = load_deployment(ROOT / "deploy" / "sim.yaml")
@@ -236,7 +236,7 @@ def test_bus_bench_across_the_namespace_link(two_hosts, tmp_path):
     h = two_hosts
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    bench = [sys.executable, "-m", "shared.operations", "bus-bench", "--certs", str(tmp_path)]
+    bench = [sys.executable, "-m", "shared.apps.operations", "bus-bench", "--certs", str(tmp_path)]
     routers = subprocess.Popen(["ip", "netns", "exec", h["robot"], *bench, "--listen", f"{h['robot_addr']}:{port}"],
                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                env=env)

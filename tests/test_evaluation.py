@@ -4,7 +4,7 @@ short closed-loop episodes with the weight-free defaults (DAISY features, geomet
 import numpy as np
 import pytest
 
-from shared import evaluation
+from shared.apps import evaluation
 from shared.core.keypoints import single_view_features
 from shared.core.fusion import View
 

@@ -84,7 +84,7 @@ def test_image_writer_raises_instead_of_returning_false(tmp_path):
 
 
 def test_recording_that_fails_midway_leaves_nothing(tmp_path, synth_scene):
-    from shared.viz import write_recording
+    from shared.apps.viz import write_recording
 
     _, views, _ = synth_scene
 
@@ -115,8 +115,8 @@ def test_dataset_and_mesh_writers_leave_no_temporary_files(tmp_path, synth_scene
 # robot description renders for the kinematics library. Recordings are streamed instead: a file being
 # recorded must be readable while it grows and after a crash (complete chunks, shared/recording/mcapio.py).
 # Recordings and process logs are appended to while they are read (crash-safe by flushing, not by renaming).
-_EXEMPT = {"shared/files.py", "shared/bench/common.py", "shared/bench/suites.py", "shared/robot/description.py", "shared/recording/mcapio.py",
-           "shared/deployment.py"}
+_EXEMPT = {"shared/files.py", "shared/apps/bench/common.py", "shared/apps/bench/suites.py", "shared/robot/description.py", "shared/recording/mcapio.py",
+           "shared/apps/deployment.py"}
 _DIRECT_WRITE = re.compile(r"np\.savez(_compressed)?\(|np\.save\(|cv2\.imwrite\(|\.write_text\(|\.write_bytes\("
                            r"|\bopen\([^)]*[\"'][wax]b?[\"']|\.tofile\(|torch\.save\(")
 

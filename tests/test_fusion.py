@@ -241,7 +241,7 @@ def test_bad_inputs_are_named(rng):
 # -- known geometry --------------------------------------------------------------------------------------------
 def _surface_samples(scene, views, rng, count=4000):
     """True surface points (on the analytic geometry) seen by at least one camera."""
-    from shared.workflows import surface_points
+    from shared.apps.workflows import surface_points
 
     pts = surface_points(views, stride=1)
     pts = pts[rng.choice(len(pts), count, replace=False)].astype(np.float64)

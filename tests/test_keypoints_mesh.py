@@ -80,7 +80,7 @@ def test_keypoints_agree_with_the_box_path_on_a_simulated_frame_set():
     (messages from the bus, the pool's FeatureMaps, 3 instances × 100 keypoints): the same instances, and every
     keypoint, and every point the surface path accepts, is a point the box path accepts for the same instance;
     the keypoints spread over the box path's accepted points as far as its own keypoints do."""
-    from shared.bench.fusion_set import frame_set_blobs, sim_frame_set
+    from shared.apps.bench.fusion_set import frame_set_blobs, sim_frame_set
     from shared.codec import decode
     from shared.perception.features import make_feature_backend
     from shared.pipeline.fusion import FrameSetFuser, FusionServiceConfig

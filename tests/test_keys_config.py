@@ -47,7 +47,7 @@ def test_a_command_reading_part_of_a_service_config_keeps_only_those_sections(tm
     """`d3f health --config deploy/services/fusion.yaml` reads the file's rig and bus only: the rest of the
     service's sections are dropped, an override of them is refused by name, a bus override applies."""
     from shared.config import load_data
-    from shared.operations import bus_from
+    from shared.apps.operations import bus_from
 
     cfg = tmp_path / "fusion.yaml"
     cfg.write_text("rig: lab\nbus: {mode: client, connect: [tcp/127.0.0.1:7447]}\nper_instance: 60\n")
@@ -67,7 +67,7 @@ def test_the_health_check_of_a_container_finds_its_service_command(tmp_path, mon
     the oldest such process under /proc; `python -m shared.cli service` counts, other programs do not. Its
     bus comes from D3F_SET's rig and bus items (the others are for the service)."""
     from shared.config import env_overrides
-    from shared.operations import bus_from, own_service, service_command
+    from shared.apps.operations import bus_from, own_service, service_command
 
     def proc(pid, *argv):
         (tmp_path / str(pid)).mkdir()
@@ -75,7 +75,7 @@ def test_the_health_check_of_a_container_finds_its_service_command(tmp_path, mon
 
     proc(7, "/usr/local/bin/d3f", "service", "fusion", "--config", "deploy/services/fusion.yaml",
          "--set", "features=bus", "--set", "bus.mode=peer")
-    proc(3, "python", "-m", "shared.operations", "health", "--self")
+    proc(3, "python", "-m", "shared.apps.operations", "health", "--self")
     proc(12, "/usr/bin/python", "-m", "shared.cli", "service", "tracker")
     (tmp_path / "self").mkdir()
     assert own_service(tmp_path) == ("fusion", "deploy/services/fusion.yaml", ["features=bus", "bus.mode=peer"])

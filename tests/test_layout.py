@@ -9,8 +9,8 @@ Ranks, lowest first; a module may import its own rank or a lower one, never a hi
   4 libraries    shared.perception, shared.sim
   5 transport    shared.bus, shared.drivers (backends may talk over the bus)
   6 stages       shared.node, shared.pipeline, shared.recording
-  7 applications shared.cli, shared.commands, shared.workflows, shared.bench, shared.evaluation,
-                 shared.training, shared.viz, shared.viewer, shared.manifests, shared.deployment, shared.operations
+  7 applications shared.cli (the entry point), shared.apps (its commands, workflows, deployments and manifests,
+                 operations, evaluation, training, benchmarks, viewer)
   8 processes    services.<name> (none imports another)
 Lazy imports inside functions count too: a rule that holds only at import time does not hold.
 """
@@ -33,9 +33,7 @@ RANKS = [
     ("shared.perception", 4), ("shared.sim", 4),
     ("shared.bus", 5), ("shared.drivers", 5),
     ("shared.node", 6), ("shared.pipeline", 6), ("shared.recording", 6),
-    ("shared.cli", 7), ("shared.workflows", 7), ("shared.bench", 7), ("shared.evaluation", 7),
-    ("shared.training", 7), ("shared.viz", 7), ("shared.deployment", 7), ("shared.viewer", 7),
-    ("shared.operations", 7), ("shared.commands", 7), ("shared.manifests", 7),
+    ("shared.cli", 7), ("shared.apps", 7),
     ("services", 8),
 ]
 # Only the transport may speak Zenoh; the method and its libraries stay pure.

@@ -112,7 +112,7 @@ def test_trained_dynamics_beat_the_constant_position_baseline_on_held_out_episod
     be much closer to the simulated keypoints than leaving every keypoint where it was (measured with three
     training episodes and 250 steps: 0.39 of the baseline's error over three training seeds, mean over the
     steps; 0.25–0.26 at the end; five episodes and 500 steps gave 0.35 and 0.24)."""
-    from shared.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
+    from shared.apps.training import evaluate, load_checkpoint, loss_curve_png, save_checkpoint, simulate_pushes, train
 
     # (The suite's workers keep both cores busy: a second process here would only add its start-up.)
     train_rec = simulate_pushes("push", 3, seed=0, pushes_per_episode=2, progress=False)

@@ -18,7 +18,7 @@ import pytest
 from shared import keys
 from shared.bus import Bus
 from shared.config import BusConfig
-from shared.deployment import load_deployment, unproduced_inputs
+from shared.apps.deployment import load_deployment, unproduced_inputs
 from shared.messages import (ArmCommand, ArmState, ErrorReport, Goal, Heartbeat, KeypointSet, LoopStatus,
                              RgbdFrame, Track)
 from shared.node import publish_frame
@@ -47,7 +47,7 @@ def test_every_input_of_the_default_deployment_has_a_producer():
 
 def test_manifest_ports_are_checked(tmp_path):
     """A port's kind fits its direction, tokens carry no type, every other port one (or `any`)."""
-    from shared.manifests import load_manifest
+    from shared.apps.manifests import load_manifest
 
     head = "name: x\nentry: a:b\nconfig: c:d\n"
     for body, match in (("inputs: {t: {key: k, kind: token}}", "not one of"),
@@ -813,7 +813,7 @@ def test_a_node_alone_says_it_found_no_peer():
 
 
 def test_the_supervisor_restarts_a_crashing_process_and_stops_everything(tmp_path):
-    from shared.deployment import Supervisor
+    from shared.apps.deployment import Supervisor
 
     dep_file = tmp_path / "crash.yaml"
     dep_file.write_text(f"""
@@ -900,7 +900,7 @@ processes:
 def test_a_supervised_process_runs_in_its_folder_and_stops_with_term_then_kill(tmp_path):
     """The one launcher (`d3f up`'s, the benchmark's): the child runs in `cwd` with its output in its log;
     `stop` ends a process that obeys SIGTERM at once and kills one that ignores it after `kill_after_s`."""
-    from shared.deployment import Supervised
+    from shared.apps.deployment import Supervised
 
     obeys = Supervised("obeys", [sys.executable, "-c", "import os, time; print(os.getcwd(), flush=True); "
                                  "time.sleep(60)"], tmp_path / "logs" / "obeys.log", dict(os.environ), cwd=tmp_path)

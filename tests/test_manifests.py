@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from shared import keys
-from shared.manifests import key_pattern, manifests
+from shared.apps.manifests import key_pattern, manifests
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -228,18 +228,18 @@ def test_the_reader_sees_what_matters():
 
 def test_every_manifest_documents_its_config_parameters_as_the_class_defines_them():
     """node.yaml's `parameters` (type, default, meaning of each config field) are what the config class says
-    today: `python -m shared.manifests --write` regenerates them; every field has a meaning."""
+    today: `python -m shared.apps.manifests --write` regenerates them; every field has a meaning."""
     import dataclasses
 
     import yaml
 
-    from shared.manifests import PARAMETERS_HEADER, config_parameters, parameters_text
+    from shared.apps.manifests import PARAMETERS_HEADER, config_parameters, parameters_text
 
     for name, m in manifests().items():
         text = m.path.read_text()
-        assert PARAMETERS_HEADER in text, f"{m.path}: no parameters section (python -m shared.manifests --write)"
+        assert PARAMETERS_HEADER in text, f"{m.path}: no parameters section (python -m shared.apps.manifests --write)"
         assert text.endswith(parameters_text(m.config_class())), \
-            f"{m.path}: parameters out of date (python -m shared.manifests --write)"
+            f"{m.path}: parameters out of date (python -m shared.apps.manifests --write)"
         documented = yaml.safe_load(text)["parameters"]
         assert list(documented) == [f.name for f in dataclasses.fields(m.config_class())], name
         empty = [k for k, v in documented.items() if not v["about"]]
@@ -248,7 +248,7 @@ def test_every_manifest_documents_its_config_parameters_as_the_class_defines_the
 
 
 def test_a_field_comment_is_read_from_its_line_the_block_above_or_its_group():
-    from shared.manifests import config_parameters
+    from shared.apps.manifests import config_parameters
 
     @dataclasses.dataclass
     class Probe:

@@ -534,7 +534,7 @@ def test_dispatcher_service_heartbeat_says_what_is_missing():
 
 def test_bench_pipeline_is_a_suite_of_the_command_line():
     from shared.cli import build_parser
-    from shared.manifests import manifests
+    from shared.apps.manifests import manifests
 
     assert build_parser().parse_args(["bench", "pipeline", "--quick"]).suite == "pipeline"
     assert {"dispatcher", "extractor"} <= set(manifests())
@@ -546,7 +546,7 @@ def test_bench_pipeline_splits_a_stage_latency_along_its_last_input():
     whose feature map the consumer missed is counted but not split."""
     import types
 
-    from shared.bench.pipeline import _POOL_PARTS, _stage_latency
+    from shared.apps.bench.pipeline import _POOL_PARTS, _stage_latency
 
     ms = 1_000_000
     views = [types.SimpleNamespace(camera_id=c) for c in ("0", "1")]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from shared import keys, messages
-from shared.manifests import Port, manifests
+from shared.apps.manifests import Port, manifests
 from shared.messages import ArmCommand, FeatureMap, Goal, Heartbeat, KeypointSet, LoopStatus, RgbdFrame, Track
 from shared.node import publish_frame
 from tests.conftest import Lossless, put_blocking, wait_for, wait_queryable, wait_subscribed

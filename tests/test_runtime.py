@@ -70,7 +70,7 @@ def test_a_thread_budget_of_zero_leaves_the_defaults_and_a_negative_one_is_refus
 
 
 def test_every_numeric_service_config_has_a_one_thread_default():
-    from shared.manifests import manifests
+    from shared.apps.manifests import manifests
 
     found = manifests()
     for name in NUMERIC_SERVICES:
@@ -172,13 +172,13 @@ def test_a_frame_set_sent_right_after_the_first_ok_heartbeat_is_fused(monkeypatc
 
 
 def test_health_does_not_count_starting_as_ready():
-    from shared.operations import HEALTH_OK
+    from shared.apps.operations import HEALTH_OK
 
     assert "starting" not in HEALTH_OK and "ok" in HEALTH_OK
 
 
 def test_the_deployment_table_counts_starting_as_not_ready():
-    from shared.deployment import readiness
+    from shared.apps.deployment import readiness
 
     rows = [("router", "pid 1", "ok", ""), ("fusion", "pid 2", "starting", "loading"),
             ("tracker", "pid 3", "degraded", "rgbd stale 3.0 s"), ("arm", "down (exit 1)", "-", "")]
@@ -187,7 +187,7 @@ def test_the_deployment_table_counts_starting_as_not_ready():
 
 
 def test_the_contention_benchmark_variants_are_valid_fusion_configs(capsys):
-    from shared.bench.contention import CONTENTION_VARIANTS, print_contention
+    from shared.apps.bench.contention import CONTENTION_VARIANTS, print_contention
     from shared.config import load
     from shared.pipeline.fusion import FusionServiceConfig
 

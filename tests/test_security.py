@@ -21,11 +21,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared import acl, keys, operations, security
+from shared import acl, keys, security
+
+from shared.apps import operations
 from shared.bus import Bus, open_session
 from shared.codec import decode, encode
 from shared.config import BusConfig, ConfigError
-from shared.manifests import manifests
+from shared.apps.manifests import manifests
 from shared.messages import ArmCommand, ArmState, Heartbeat
 from shared.node import Heartbeats
 from tests.conftest import free_port, wait_for
@@ -577,7 +579,7 @@ def _includes(outer: str, inner: str) -> bool:
 
 def _declared(m) -> dict:
     """A manifest's key expressions (any rig) by the grant each needs."""
-    from shared.manifests import key_pattern
+    from shared.apps.manifests import key_pattern
 
     out = {f: set() for f in GRANT_FIELDS}
     for port in m.inputs + m.outputs:

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from shared import evaluation
+from shared.apps import evaluation
 from shared.pipeline.planner import ClosedLoop
 from shared.pipeline.sim_loop import SimLoopIO
 from shared.sim.episode import build_episode_worlds

@@ -29,7 +29,7 @@ def sim_sequence():
     from shared.sim.tasks import quat_mul, quat_z
     from shared.sim.world import SimConfig, SimWorld
     from shared.core.keypoints import extract_keypoints
-    from shared.workflows import masks_from_segmentation
+    from shared.apps.workflows import masks_from_segmentation
 
     objs = [make_object("shoe", 1), make_object("box", 6), make_object("mug", 0)]  # checker-textured
     world = SimWorld(SimConfig(), objs)
@@ -420,7 +420,7 @@ def test_static_real_scene_does_not_drift(seven_scenes):
     the same place (10, 30, 50, 70), should stay where they are. Three instances: the kitchen cut in thirds."""
     from shared.core.datasets import load_7scenes_frames
     from shared.core.keypoints import farthest_point_sampling
-    from shared.workflows import surface_points
+    from shared.apps.workflows import surface_points
 
     rig_a = load_7scenes_frames(seven_scenes, [0, 20, 40, 60])
     rig_b = load_7scenes_frames(seven_scenes, [10, 30, 50, 70])

@@ -69,7 +69,7 @@ def entity_rows(path) -> dict[str, int]:
 
 
 def test_view_recording_writes_an_rrd_with_every_kind(tmp_path):
-    from shared.viewer import view_recording
+    from shared.apps.viewer import view_recording
 
     t0 = 1_800_000_000_000_000_000
     w = RecordingWriter(tmp_path / "all.mcap", WriterConfig(fsync=False))
@@ -101,7 +101,7 @@ def test_view_recording_writes_an_rrd_with_every_kind(tmp_path):
 
 def test_live_viewer_service_logs_bus_traffic(tmp_path):
     from services.viewer.service import run
-    from shared.viewer import ViewerServiceConfig
+    from shared.apps.viewer import ViewerServiceConfig
     from shared.bus import Bus
     from shared.config import BusConfig
     from tests.conftest import free_port, wait_for, wait_subscribed

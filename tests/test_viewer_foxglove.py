@@ -289,7 +289,7 @@ def test_the_live_foxglove_view_serves_the_bus_read_only_on_loopback(tmp_path):
     from services.viewer.service import run
     from shared.bus import Bus
     from shared.config import BusConfig
-    from shared.viewer import ViewerServiceConfig
+    from shared.apps.viewer import ViewerServiceConfig
     from tests.conftest import free_port, wait_subscribed
     from tests.test_viewer import RIG, messages
 

@@ -17,7 +17,7 @@ outputs:
   errors: {key: "d3f/{rig}/errors/dispatcher/error", type: ErrorReport}
 
 # parameters: every field of the config class, its type, default and meaning (generated from the class:
-# python -m shared.manifests --write; tests/test_manifests.py checks it is current)
+# python -m shared.apps.manifests --write; tests/test_manifests.py checks it is current)
 parameters:
   rig: {type: str, default: default, about: 'the rig this service belongs to: the <rig> of every key it reads and writes'}
   pool: {type: str, default: features, about: 'the pool''s name: its workers join it under d3f/<rig>/jobs/<pool>/…'}

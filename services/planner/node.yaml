@@ -18,7 +18,7 @@ outputs:
   errors: {key: "d3f/{rig}/errors/planner/error", type: ErrorReport}
 
 # parameters: every field of the config class, its type, default and meaning (generated from the class:
-# python -m shared.manifests --write; tests/test_manifests.py checks it is current)
+# python -m shared.apps.manifests --write; tests/test_manifests.py checks it is current)
 parameters:
   rig: {type: str, default: default, about: 'the rig this service belongs to: the <rig> of every key it reads and writes'}
   threads: {type: int, default: 1, about: 'CPU threads of its numeric pools (torch, OpenMP, OpenCV): see shared.node.thread_budget'}

@@ -9,7 +9,7 @@ outputs:
   errors: {key: "d3f/{rig}/errors/router/error", type: ErrorReport}
 
 # parameters: every field of the config class, its type, default and meaning (generated from the class:
-# python -m shared.manifests --write; tests/test_manifests.py checks it is current)
+# python -m shared.apps.manifests --write; tests/test_manifests.py checks it is current)
 parameters:
   rig: {type: str, default: default, about: 'the rig this service belongs to: the <rig> of every key it reads and writes'}
   listen:

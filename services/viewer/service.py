@@ -1,5 +1,5 @@
 """Viewer service: everything on the rig's keys streamed to rerun, to a running viewer (`url`) or into an
-.rrd file (`rrd`), with the default layout of `shared.viewer`; or, with `foxglove: true`, served to Foxglove
+.rrd file (`rrd`), with the default layout of `shared.apps.viewer`; or, with `foxglove: true`, served to Foxglove
 over its WebSocket protocol (`d3f view --foxglove`)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import threading
 
 from shared.bus import Bus
 from shared.node import Node, service_main
-from shared.viewer import LiveViewer, RerunLogger, ViewerServiceConfig, open_stream
+from shared.apps.viewer import LiveViewer, RerunLogger, ViewerServiceConfig, open_stream
 
 log = logging.getLogger("d3f.viewer")
 

@@ -2,7 +2,7 @@
 arm's controller called in turn, in simulated time (a `LoopIO` of shared.pipeline.planner).
 
 Each stage runs with its service's typed config (a deployment's, e.g. deploy/sim.yaml: see
-`shared.evaluation.stage_configs`) and does what its service does with it: the sim renders one frame set of
+`shared.apps.evaluation.stage_configs`) and does what its service does with it: the sim renders one frame set of
 its cameras (RgbdFrame per camera, its segmentation as sim-oracle InstanceMasks when `publish_masks`), the
 extractor computes each camera's FeatureMap (when fusion or the tracker takes `features: bus`), fusion fuses
 the set into a KeypointSet (it publishes one for every complete set, so the tracker is offered every one),

@@ -1,7 +1,7 @@
 """Deployments: which processes run together (deploy/<name>.yaml: the rig, the router, each process's service,
 config file and overrides), whether every declared input has a producer, and `d3f up`, which starts them
 supervised on this machine (restarts with back-off, one log each, their heartbeats in a status table). The
-services themselves are described by their manifests (shared/manifests.py)."""
+services themselves are described by their manifests (shared/apps/manifests.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from shared.manifests import ANY, PRODUCED_BY, key_pattern, manifests
+from shared.apps.manifests import ANY, PRODUCED_BY, key_pattern, manifests
 
 # -- deployments: which processes run together ---------------------------------------------------------------
 @dataclass(frozen=True)
@@ -367,7 +367,7 @@ class Supervisor:
 def readiness(rows: list[tuple[str, str, str, str]]) -> str:
     """"ready k/n (not yet: …)" over status rows (process, state, heartbeat status, detail): ready is what
     `d3f health` accepts (`ok`, `degraded`); `starting`, silent, down and error are not."""
-    from shared.operations import HEALTH_OK
+    from shared.apps.operations import HEALTH_OK
 
     waiting = [n for n, _, h, _ in rows if h not in HEALTH_OK]
     return f"ready {len(rows) - len(waiting)}/{len(rows)}" + (f" (not yet: {', '.join(waiting)})" if waiting else "")

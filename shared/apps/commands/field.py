@@ -1,5 +1,5 @@
 """The one-process commands on recorded or simulated frames: query, keypoints, mesh, pca, features, masks,
-synth, demo, sim (`shared/workflows.py` does their work; imported per command, as it loads torch)."""
+synth, demo, sim (`shared/apps/workflows.py` does their work; imported per command, as it loads torch)."""
 
 from __future__ import annotations
 
@@ -98,7 +98,7 @@ def register(sub) -> None:
 
 def _query(args) -> int:
     """`d3f query`: the fused field of one frame at given points."""
-    from shared import workflows
+    from shared.apps import workflows
 
     out = workflows.query(args.data, args.time, args.points, args.out, args.mu, args.features)
     print(f"{args.out}: {len(out['dist'])} points, {int(out['valid'].sum())} valid")
@@ -107,7 +107,7 @@ def _query(args) -> int:
 
 def _keypoints(args) -> int:
     """`d3f keypoints`: per-instance surface keypoints of one frame."""
-    from shared import workflows
+    from shared.apps import workflows
 
     res = workflows.keypoints(args.data, args.time, args.bounds, args.per_instance, args.out, args.mu,
                               args.masks)
@@ -118,7 +118,7 @@ def _keypoints(args) -> int:
 
 def _mesh(args) -> int:
     """`d3f mesh`: a marching-cubes mesh of the fused distance."""
-    from shared import workflows
+    from shared.apps import workflows
 
     verts, faces = workflows.mesh(args.data, args.time, args.bounds, args.out, args.voxel, args.color,
                                   args.mu, args.features, args.weights, args.pca)
@@ -128,7 +128,7 @@ def _mesh(args) -> int:
 
 def _features(args) -> int:
     """`d3f features`: dense descriptors of one image."""
-    from shared import workflows
+    from shared.apps import workflows
 
     out = workflows.features(args.backend, args.image, args.out, args.weights, args.device)
     print(f"{args.out}: feats {out['feats'].shape} {out['feats'].dtype}, scale {out['scale']:.3f}")
@@ -137,7 +137,7 @@ def _features(args) -> int:
 
 def _masks(args) -> int:
     """`d3f masks`: instance masks of one frame."""
-    from shared import workflows
+    from shared.apps import workflows
 
     out = workflows.masks(args.backend, args.data, args.time, args.out, args.queries, args.weights,
                           args.device)
@@ -148,7 +148,7 @@ def _masks(args) -> int:
 
 def _pca(args) -> int:
     """`d3f pca fit`: a feature-to-RGB PCA."""
-    from shared import workflows
+    from shared.apps import workflows
 
     pca = workflows.fit_pca(args.images, args.out, args.features, args.weights)
     print(f"{args.out}: PCA of {pca.mean.shape[0]}-channel {args.features} features over "
@@ -169,7 +169,7 @@ def _synth(args) -> int:
 
 def _demo(args) -> int:
     """`d3f demo`: the one-process pipeline on the built-in scene."""
-    from shared import workflows
+    from shared.apps import workflows
 
     res = workflows.demo(args.out, args.seed, args.scene, args.task)
     print("demo outputs:")

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from shared.config import BusConfig
-from shared.manifests import manifests
+from shared.apps.manifests import manifests
 
 
 def register(sub) -> None:
@@ -170,7 +170,7 @@ def _view(args) -> int:
             x for kv in ["foxglove=true", f"foxglove_port={args.port}", f"foxglove_host={args.host}", *args.set]
             for x in ("--set", kv)]
         return manifests()["viewer"].main()(argv)  # the viewer service, as `d3f service viewer` runs it
-    from shared.viewer import view_recording
+    from shared.apps.viewer import view_recording
 
     if args.file is None:
         raise ValueError("d3f view: give a recording, or --foxglove for the live bus")
@@ -180,7 +180,7 @@ def _view(args) -> int:
     print(f"{out or args.connect_viewer}: {sum(counts.values())} messages logged "
           f"({', '.join(f'{k} {v}' for k, v in sorted(counts.items()))})")
     if args.screenshot and out:
-        from shared.viewer import screenshot
+        from shared.apps.viewer import screenshot
 
         print(f"{screenshot(out, args.screenshot)}: the default layout")
     return 0

@@ -73,7 +73,7 @@ class EvalConfig:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
         if self.record and self.services:
             raise ValueError("record: in-process episodes only; record a deployment with its recorder service")
-        from shared.deployment import sets_by_process
+        from shared.apps.deployment import sets_by_process
 
         sets_by_process(list(self.sets))
 
@@ -107,7 +107,7 @@ class EpisodeResult:
 def episode_sets(cfg: EvalConfig, task: str, seed: int, style: str, method: str) -> list[str]:
     """The PROCESS.key=value overrides of one episode: the evaluation's own, then the episode's task, seed and
     goal style, the planner's mode for the task, and fusion's descriptors for the method."""
-    from shared.deployment import load_deployment
+    from shared.apps.deployment import load_deployment
 
     if task not in PLANNER_MODE:
         raise ValueError(f"task {task!r}: the closed loop runs {sorted(PLANNER_MODE)}")
@@ -142,7 +142,7 @@ def ensure_dynamics(cfg: EvalConfig, task: str) -> str:
 
     path = Path(cfg.dynamics_dir) / task / "dynamics.pt"
     if not path.is_file():
-        from shared.training import train_dynamics
+        from shared.apps.training import train_dynamics
 
         log.info("no learned %s dynamics at %s: training them (simulated pushes, then the GNN)", task, path)
         m = train_dynamics(task, path.parent, **DYNAMICS_RECIPE)
@@ -154,7 +154,7 @@ def ensure_dynamics(cfg: EvalConfig, task: str) -> str:
 def stage_configs(deployment: str, sets: list[str]):
     """The typed configs of the deployment's stages (StageConfigs), each as its process would run it: its
     config file, the deployment's `set`, then `sets` (PROCESS.key=value), on the deployment's rig."""
-    from shared.deployment import effective_config, load_deployment, sets_by_process
+    from shared.apps.deployment import effective_config, load_deployment, sets_by_process
     from shared.pipeline.sim_loop import StageConfigs
 
     dep = load_deployment(deployment)
@@ -230,7 +230,7 @@ def _services_episode(task, seed, style, method, cfg: EvalConfig, sets) -> Episo
     import time
     from pathlib import Path
 
-    from shared.deployment import up
+    from shared.apps.deployment import up
 
     t0 = time.monotonic()
     outcome: list = []

@@ -106,7 +106,7 @@ def bench_scene(seed: int = 0):
 
 def query_points(views: list[View], n: int, seed: int = 0) -> torch.Tensor:
     """n points near observed surfaces (surface samples plus up to ±3 cm noise), world metres."""
-    from shared.workflows import surface_points
+    from shared.apps.workflows import surface_points
 
     rng = np.random.default_rng(seed)
     surf = surface_points(views, stride=2)

@@ -146,7 +146,7 @@ def key_pattern(template: str, rig: str) -> str:
 
 # -- the config's parameters, documented in node.yaml ----------------------------------------------------------
 PARAMETERS_HEADER = ("# parameters: every field of the config class, its type, default and meaning (generated from the "
-                     "class:\n# python -m shared.manifests --write; tests/test_manifests.py checks it is current)\n")
+                     "class:\n# python -m shared.apps.manifests --write; tests/test_manifests.py checks it is current)\n")
 
 
 def _field_comments(cls) -> tuple[dict[str, str], dict[str, str]]:
@@ -250,6 +250,6 @@ if __name__ == "__main__":
     import sys
 
     if sys.argv[1:] != ["--write"]:
-        sys.exit("usage: python -m shared.manifests --write  (regenerates every services/*/node.yaml parameters)")
+        sys.exit("usage: python -m shared.apps.manifests --write  (regenerates every services/*/node.yaml parameters)")
     for m in manifests().values():
         print(f"{m.path}: {'written' if write_parameters(m) else 'current'}")

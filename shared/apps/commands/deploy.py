@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.manifests import manifests
+from shared.apps.manifests import manifests
 
 
 def register(sub) -> None:
@@ -43,8 +43,8 @@ def _service(args) -> int:
 
 
 def _up(args) -> int:
-    """`d3f up`: a deployment's processes, supervised (shared/deployment.py)."""
-    from shared.deployment import up
+    """`d3f up`: a deployment's processes, supervised (shared/apps/deployment.py)."""
+    from shared.apps.deployment import up
 
     return up(args.config, args.logs, args.port, args.set, args.episode, args.timeout)
 

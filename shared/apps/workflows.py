@@ -203,7 +203,7 @@ def demo(out_dir: str | Path, seed: int = 0, scene: str = "sim", task: str = "re
     ray-cast synthetic scene → fused field, keypoints, meshes and a rerun recording under out_dir."""
     from shared.core.keypoints import extract_keypoints
     from shared.core.mesh import extract_mesh, instance_colors, vertex_colors, write_ply
-    from shared.viz import write_recording
+    from shared.apps.viz import write_recording
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.bench.common import baseline_fused_features, bench_scene, measure, query_points
-from shared.bench.fusion_set import frame_set_blobs, sim_frame_set
+from shared.apps.bench.common import baseline_fused_features, bench_scene, measure, query_points
+from shared.apps.bench.fusion_set import frame_set_blobs, sim_frame_set
 from shared.core.fusion import DescriptorField, View
 
 
@@ -50,7 +50,7 @@ def bench_fusion(quick: bool = False) -> dict:
         field = None  # release the tables before the next channel count
         gc.collect()
     # Distance + masks only (what keypoint search evaluates most).
-    from shared.workflows import masks_from_segmentation
+    from shared.apps.workflows import masks_from_segmentation
 
     masks, _ = masks_from_segmentation(segs)
     field = DescriptorField(views)
@@ -64,7 +64,7 @@ def bench_fusion(quick: bool = False) -> dict:
 
 def bench_keypoints(views, segs, repeats: int = 3) -> dict:
     from shared.core.keypoints import extract_keypoints
-    from shared.workflows import masks_from_segmentation
+    from shared.apps.workflows import masks_from_segmentation
 
     masks, num = masks_from_segmentation(segs)
     field = DescriptorField(views)
@@ -147,7 +147,7 @@ def bench_perception(quick: bool = False) -> dict:
     return out
 
 
-SEVEN_SCENES = Path(__file__).resolve().parents[3] / "shared" / "data" / "7scenes"
+SEVEN_SCENES = Path(__file__).resolve().parents[4] / "shared" / "data" / "7scenes"
 
 
 POSE_VERIFIED_PX = 8.0
@@ -234,7 +234,7 @@ def bench_consensus(views, segs, quick: bool = False) -> dict:
 
     def fuse_and_keypoints():
         from shared.core.keypoints import extract_keypoints
-        from shared.workflows import masks_from_segmentation
+        from shared.apps.workflows import masks_from_segmentation
 
         masks, _ = masks_from_segmentation([r.label_map for r in merge_views(views, per_view)])
         field = DescriptorField(views)
@@ -256,7 +256,7 @@ def tracking_scene(steps: int, channels: int = 1024, seed: int = 0):
     from shared.sim.world import SimConfig, SimWorld
     from shared.core.keypoints import extract_keypoints
     from shared.perception.features import ClassicalFeatures
-    from shared.workflows import masks_from_segmentation
+    from shared.apps.workflows import masks_from_segmentation
 
     objs = [make_object("shoe", 1), make_object("box", 6), make_object("mug", 0)]
     place = {"shoe_1": (0.05, -0.12, 0.3), "box_6": (0.15, 0.1, 0.0), "mug_0": (-0.1, 0.12, 1.0)}

@@ -64,7 +64,7 @@ def _evaluate(args) -> int:
     """`d3f eval`: closed-loop episodes, a table per task and goal style, results.json and fig5.png."""
     from pathlib import Path
 
-    from shared import evaluation
+    from shared.apps import evaluation
     from shared.files import write_text
 
     methods = [m for m in args.methods.split(",") if m]
@@ -104,7 +104,7 @@ def _evaluate(args) -> int:
 def _train_dynamics(args) -> int:
     """`d3f train-dynamics`: simulated pushes, the GNN trained on them, its held-out rollout error."""
     from shared.core.gnn import GnnConfig
-    from shared.training import train_dynamics
+    from shared.apps.training import train_dynamics
 
     m = train_dynamics(args.task, args.out, args.episodes, args.held_out, args.steps, args.seed, args.pushes,
                        GnnConfig(hidden=args.hidden))
@@ -123,8 +123,8 @@ def _train_dynamics(args) -> int:
 
 def _bench(args) -> int:
     """`d3f bench SUITE`: figures and ratios against the baselines run in the same process."""
-    from shared import bench
-    from shared.bench import contention
+    from shared.apps import bench
+    from shared.apps.bench import contention
 
     results = bench.run(args.suite, quick=args.quick, reference=args.reference, data=args.data,
                         variants=args.variants.split(",") if args.variants else None)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import os
 
-from shared.bench.fusion_set import FUSION_SET_STAGES
-from shared.bench.pipeline import PIPELINE_TARGETS
+from shared.apps.bench.fusion_set import FUSION_SET_STAGES
+from shared.apps.bench.pipeline import PIPELINE_TARGETS
 
 
 def print_results(results: dict) -> None:

@@ -18,8 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from shared.bench.common import PIPELINE_RIG
-from shared.bench.pipeline import _free_port, _PipelineProbe, _proc_sample, _start_service, _stop
+from shared.apps.bench.common import PIPELINE_RIG
+from shared.apps.bench.pipeline import _free_port, _PipelineProbe, _proc_sample, _start_service, _stop
 
 log = logging.getLogger("d3f.bench")
 

@@ -9,9 +9,9 @@ import platform
 
 import torch
 
-from shared.bench.pipeline import bench_pipeline
-from shared.bench.report import print_results
-from shared.bench.suites import (bench_descriptor, bench_fusion, bench_gpu, bench_perception, bench_planning,
+from shared.apps.bench.pipeline import bench_pipeline
+from shared.apps.bench.report import print_results
+from shared.apps.bench.suites import (bench_descriptor, bench_fusion, bench_gpu, bench_perception, bench_planning,
                                  bench_recording, bench_sim, bench_tracking)
 
 __all__ = ["run", "print_results"]

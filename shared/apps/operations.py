@@ -25,7 +25,7 @@ HEALTH_OK = ("ok", "degraded")
 
 
 def register(sub) -> None:
-    """Add this module's subcommands to `sub` (the `d3f` parser's, or `python -m shared.operations`'s), each with
+    """Add this module's subcommands to `sub` (the `d3f` parser's, or `python -m shared.apps.operations`'s), each with
     its handler."""
     p = sub.add_parser("certs", help="make a test CA and a certificate (and password) per service identity")
     p.add_argument("--out", required=True, help="folder for ca.pem, <identity>.pem, <identity>-key.pem (0600)")
@@ -466,7 +466,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m shared.operations health ...`: the same commands as `d3f health ...` without loading the
+    """`python -m shared.apps.operations health ...`: the same commands as `d3f health ...` without loading the
     rest of the command line (torch among it), for container health checks that run every few seconds."""
     args = parse(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

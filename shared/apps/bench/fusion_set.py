@@ -9,7 +9,7 @@ import time
 import numpy as np
 import torch
 
-from shared.bench.common import PIPELINE_RIG
+from shared.apps.bench.common import PIPELINE_RIG
 from shared.core.fusion import View
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from shared.bench.common import PIPELINE_RIG, _status_kb
-from shared.bench.fusion_set import bench_fusion_set
+from shared.apps.bench.common import PIPELINE_RIG, _status_kb
+from shared.apps.bench.fusion_set import bench_fusion_set
 
 
 # -- the pipeline over Zenoh: camera → dispatcher → extractor workers → features → fusion → tracker ----------------
@@ -58,9 +58,9 @@ def _start_service(name: str, port: int, sets: list[str], log_dir: Path):
     """`d3f service NAME` with its deploy config, joined to the bench's session on `port`, started as `d3f up`
     starts its processes (`deployment.Supervised`: it dies with the bench); its thread budget comes from that
     config (`threads`), as under `d3f up`."""
-    from shared.deployment import Supervised
+    from shared.apps.deployment import Supervised
 
-    repo = Path(__file__).resolve().parents[2]
+    repo = Path(__file__).resolve().parents[3]
     args = [sys.executable, "-m", "shared.cli", "service", name, "--config", f"deploy/services/{name}.yaml",
             "--set", f"rig={PIPELINE_RIG}", "--set", f"bus.connect=[tcp/127.0.0.1:{port}]"]
     for s in sets:
