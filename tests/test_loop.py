@@ -291,6 +291,19 @@ def _plan_and_inputs():
         pts[None], 100.0, np.array([10.0]))
 
 
+def _two_instances():
+    """_plan_and_inputs with a second instance 12 cm beside the first (producer ids 5 and 7, each the goal
+    id of one half of the goal image)."""
+    track, goal, grasp, place, make_plan = _plan_and_inputs()
+    pts = np.concatenate([track.points, track.points + [0.0, 0.12, 0.0]])
+    track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
+                                transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
+                                feats=np.concatenate([track.feats] * 2), source_instance_ids=np.array([5, 7], np.int32))
+    label_map = np.full((48, 64), 5, np.int32)
+    label_map[:, 32:] = 7
+    return track, dataclasses.replace(goal, label_map=label_map), grasp, place, make_plan
+
+
 def _l_shape(n_per_side: int) -> np.ndarray:
     """Points (N, 3) world metres on an L-shaped plate 3 cm above the table (no symmetry to confuse a fit)."""
     xs, ys = np.meshgrid(np.linspace(-0.05, 0.05, 2 * n_per_side), np.linspace(-0.03, 0.03, n_per_side))
@@ -381,14 +394,7 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
     from shared.core.objective import ReprojectionCost, project
     from shared.pipeline.planner import ClosedLoop, GoalModel, PlannerServiceConfig
 
-    track, goal, grasp, place, make_plan = _plan_and_inputs()
-    pts = np.concatenate([track.points, track.points + [0.0, 0.12, 0.0]])
-    track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
-                                transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
-                                feats=np.concatenate([track.feats] * 2), source_instance_ids=np.array([5, 7], np.int32))
-    label_map = np.full((48, 64), 5, np.int32)
-    label_map[:, 32:] = 7
-    goal = dataclasses.replace(goal, label_map=label_map)
+    track, goal, grasp, place, make_plan = _two_instances()
 
     def px_off(self, tr, priors=None):
         uv = project(np.asarray(tr.points, float), self.intrinsics, self.world_to_camera)[0] + [off_px, 0.0]
@@ -396,7 +402,9 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
 
     monkeypatch.setattr(GoalModel, "cost", px_off)
     io = ScriptedIO(track, goal)
-    loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=4, settle_s=0.0, gripper_wait_s=0.01), io)
+    # The deployment's 3 px goal tolerance (the planner's default is 6): 6 px off is not at the goal.
+    loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=4, settle_s=0.0, gripper_wait_s=0.01,
+                                           planning={"tolerance_px": 3.0}), io)
     weights = []
 
     def plan(points, instance, cost, q, push_only=()):
@@ -423,14 +431,7 @@ def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_
     from shared.core.objective import ReprojectionCost, project
     from shared.pipeline.planner import ClosedLoop, GoalModel, PlannerServiceConfig
 
-    track, goal, grasp, place, make_plan = _plan_and_inputs()
-    pts = np.concatenate([track.points, track.points + [0.0, 0.12, 0.0]])
-    track = dataclasses.replace(track, points=pts, instance=np.repeat(np.array([1, 2], np.int32), 12),
-                                transforms=np.stack([np.eye(4)] * 2), instance_ids=np.array([1, 2], np.int32),
-                                feats=np.concatenate([track.feats] * 2), source_instance_ids=np.array([5, 7], np.int32))
-    label_map = np.full((48, 64), 5, np.int32)
-    label_map[:, 32:] = 7
-    goal = dataclasses.replace(goal, label_map=label_map)
+    track, goal, grasp, place, make_plan = _two_instances()
 
     def run(first_px: list, move_at: int | None = None, settled_px: float = 6.0):
         reads = iter(first_px)
@@ -446,7 +447,8 @@ def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_
         monkeypatch.setattr(GoalModel, "cost", px_off)
         io = ScriptedIO(track, goal)
         loop = ClosedLoop(PlannerServiceConfig(rig="p", max_actions=len(first_px) - 1, settle_s=0.0,
-                                               gripper_wait_s=0.01, set_aside_after=0, settled_px=settled_px), io)
+                                               gripper_wait_s=0.01, set_aside_after=0, settled_px=settled_px,
+                                               planning={"tolerance_px": 3.0}), io)
         counted = []
 
         def plan(points, instance, cost, q, push_only=()):
