@@ -426,14 +426,15 @@ def test_planner_loop_leaves_an_instance_its_corrections_do_not_improve(monkeypa
 def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_off(monkeypatch):
     """Instance 1 reads 2 px from its goal at the first look (within the 3 px tolerance: settled), then 5 and
     5.5 px without moving (look-to-look noise under settled_px, 6 px: it stays settled and weighs nothing),
-    then 7 px (unsettled: it counts again). A second run: settled at 2 px, then moved by 1 cm, it counts
-    again whatever its error reads. Instance 2, 10 px off throughout, always counts."""
+    then 7 px (unsettled: it counts again). Settled at 2 px, then moved by 1 cm, it counts again whatever its
+    error reads; and so it does when the instance an action moved lands 1 cm beside it. Instance 2, 10 px
+    off throughout (every action is on it), always counts."""
     from shared.core.objective import ReprojectionCost, project
     from shared.pipeline.planner import ClosedLoop, GoalModel, PlannerServiceConfig
 
     track, goal, grasp, place, make_plan = _two_instances()
 
-    def run(first_px: list, move_at: int | None = None, settled_px: float = 6.0):
+    def run(first_px: list, move_at: int | None = None, settled_px: float = 6.0, land_beside_at: int | None = None):
         reads = iter(first_px)
 
         def px_off(self, tr, priors=None):
@@ -457,6 +458,11 @@ def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_
                 moved = np.array(io._track.points, copy=True)
                 moved[np.asarray(io._track.instance) == 1] += [0.01, 0.0, 0.0]
                 io._track = dataclasses.replace(io._track, points=moved)
+            if land_beside_at is not None and len(counted) == land_beside_at:  # instance 2 set down 1 cm beside it
+                moved = np.array(io._track.points, copy=True)
+                one, two = np.asarray(io._track.instance) == 1, np.asarray(io._track.instance) == 2
+                moved[two, 1] += moved[one, 1].max() + 0.01 - moved[two, 1].min()
+                io._track = dataclasses.replace(io._track, points=moved)
             # The action is on instance 2 (the one far off): instance 1 is left alone.
             return dataclasses.replace(make_plan(loop.planner), actions=loop.planner.encode(2, grasp, place)[None])
 
@@ -467,6 +473,8 @@ def test_an_instance_seen_at_its_goal_stays_settled_until_it_moves_or_reads_far_
     assert run([2.0, 5.0, 5.5, 7.0, 2.5]) == [(False, True), (False, True), (False, True), (True, True),
                                                (False, True)]
     assert run([2.0, 2.0, 2.0], move_at=1) == [(False, True), (True, True), (False, True)]
+    # Instance 2 (the one acted on) set down within settled_contact_m (2 cm) of it: it may have been touched.
+    assert run([2.0, 5.0, 5.0], land_beside_at=1) == [(False, True), (True, True), (True, True)]
     # Off (settled_px 0): what it reads is what counts, every time.
     assert run([2.0, 5.0, 5.5], settled_px=0.0) == [(True, True)] * 3
 

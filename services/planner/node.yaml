@@ -72,12 +72,23 @@ parameters:
       as settled: its error no longer counts until it moves (its keypoints'' centroid settled_move_m from where it settled:
       another action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error that wanders
       by a few pixels from look to look; without this a good placement is "corrected" on noise, and a correction moves
-      it by the placement''s own error. 0: off.'}
+      it by the placement''s own error. 0: off. An action also unsettles every instance within settled_contact_m (xy)
+      of where the instance it acted on now is: it may have touched them (a mug set on the pad of its goal shifts the
+      pad by millimetres).'}
   settled_move_m: {type: float, default: 0.006, about: 'An instance seen at its goal (RMS within planning''s tolerance_px)
       counts as settled: its error no longer counts until it moves (its keypoints'' centroid settled_move_m from where
       it settled: another action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error
       that wanders by a few pixels from look to look; without this a good placement is "corrected" on noise, and a correction
-      moves it by the placement''s own error. 0: off.'}
+      moves it by the placement''s own error. 0: off. An action also unsettles every instance within settled_contact_m
+      (xy) of where the instance it acted on now is: it may have touched them (a mug set on the pad of its goal shifts
+      the pad by millimetres).'}
+  settled_contact_m: {type: float, default: 0.02, about: 'An instance seen at its goal (RMS within planning''s tolerance_px)
+      counts as settled: its error no longer counts until it moves (its keypoints'' centroid settled_move_m from where
+      it settled: another action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error
+      that wanders by a few pixels from look to look; without this a good placement is "corrected" on noise, and a correction
+      moves it by the placement''s own error. 0: off. An action also unsettles every instance within settled_contact_m
+      (xy) of where the instance it acted on now is: it may have touched them (a mug set on the pad of its goal shifts
+      the pad by millimetres).'}
   grasp_retries: {type: int, default: 2, about: 'Picks of an instance that do not move it (its tracked centroid moves
       less than a third of what the plan meant) before it is pushed instead; pushes of it that keep failing as often:
       it is set aside.'}

@@ -83,8 +83,11 @@ class PlannerServiceConfig:
     # action knocked it) or reads above settled_px. Fresh keypoints give a resting instance an error that
     # wanders by a few pixels from look to look; without this a good placement is "corrected" on noise, and a
     # correction moves it by the placement's own error. 0: off.
+    # An action also unsettles every instance within settled_contact_m (xy) of where the instance it acted on
+    # now is: it may have touched them (a mug set on the pad of its goal shifts the pad by millimetres).
     settled_px: float = 6.0
     settled_move_m: float = 0.006
+    settled_contact_m: float = 0.02
     # Picks of an instance that do not move it (its tracked centroid moves less than a third of what the plan
     # meant) before it is pushed instead; pushes of it that keep failing as often: it is set aside.
     grasp_retries: int = 2
@@ -135,8 +138,8 @@ class PlannerServiceConfig:
             raise ValueError(f"feature_weight must be ≥ 0, got {self.feature_weight}")
         if self.set_aside_after < 0 or self.correction_px <= 0:
             raise ValueError("set_aside_after must be ≥ 0 and correction_px > 0")
-        if self.settled_px < 0 or self.settled_move_m <= 0:
-            raise ValueError("settled_px must be ≥ 0 (0: off) and settled_move_m > 0")
+        if self.settled_px < 0 or self.settled_move_m <= 0 or self.settled_contact_m < 0:
+            raise ValueError("settled_px must be ≥ 0 (0: off), settled_move_m > 0 and settled_contact_m ≥ 0")
         if self.grasp_retries < 1 or self.max_failed_actions < 1:
             raise ValueError("grasp_retries and max_failed_actions must be ≥ 1")
         if self.refine_goal_camera and not self.cameras:
@@ -553,8 +556,9 @@ class ClosedLoop:
                 self._turns = {ident[int(k)]: r.theta for k, r in model.registrations.items() if int(k) in ident}
                 per = cost.instance_costs(track.points, track.instance)
                 self._log_track(track, cost, per)
+                acted = self._last_action["id"] if self._last_action is not None else None
                 self._judge_last_action(track, per, ident)
-                self._update_settled(track, per, ident)
+                self._update_settled(track, per, ident, acted)
                 cost = self._without_set_aside(track, cost, ident)
                 q = self.io.arm_state().joint_positions
                 push_only = {k for k, x in ident.items() if x in self.push_only}
@@ -673,26 +677,34 @@ class ClosedLoop:
                 log.info("instance %d left where it is: %d corrections did not lower its error (%.1f px)",
                          src, self._stalls[src], rms_now)
 
-    def _update_settled(self, track: Track, per: dict, ident: dict) -> None:
+    def _update_settled(self, track: Track, per: dict, ident: dict, acted: int | None) -> None:
         """Settle the instances at their goal now; unsettle the ones that moved, read above settled_px, or
-        the last action acted on (see PlannerServiceConfig.settled_px)."""
+        that the last action (on instance `acted`, by its id) may have touched (see
+        PlannerServiceConfig.settled_px)."""
         cfg = self.cfg
         if cfg.settled_px <= 0:
             return
         tol = self.planner.cfg.tolerance_px
+        points, inst = np.asarray(track.points, float), np.asarray(track.instance)
+        by_id = {x: k for k, x in ident.items()}
+        near = points[inst == by_id[acted], :2] if acted in by_id else np.zeros((0, 2))
         for k, x in ident.items():
-            sel = np.asarray(track.instance) == k
+            sel = inst == k
             if not sel.any() or k not in per:
                 continue
-            centroid = np.asarray(track.points, float)[sel].mean(0)
+            centroid = points[sel].mean(0)
             rms = float(np.sqrt(per[k][0]))
             if x in self.settled:
                 moved = float(np.linalg.norm(centroid[:2] - self.settled[x][:2]))
-                if moved > cfg.settled_move_m or rms > cfg.settled_px:
+                touched = x == acted or (len(near) > 0 and float(np.min(np.linalg.norm(
+                    points[sel, None, :2] - near[None], axis=-1))) <= cfg.settled_contact_m)
+                if moved > cfg.settled_move_m or rms > cfg.settled_px or touched:
                     del self.settled[x]
                     log.info("instance %d no longer settled: %s", x, f"moved {1000 * moved:.0f} mm"
-                             if moved > cfg.settled_move_m else f"its error reads {rms:.1f} px")
-            elif rms <= tol and per[k][1] > 0:
+                             if moved > cfg.settled_move_m else f"its error reads {rms:.1f} px"
+                             if rms > cfg.settled_px else "the last action may have touched it")
+                    continue
+            if x not in self.settled and rms <= tol and per[k][1] > 0:
                 self.settled[x] = centroid
                 log.info("instance %d settled at its goal (%.1f px)", x, rms)
 
