@@ -570,6 +570,10 @@ class ClosedLoop:
             self.io.publish_plan(plan.to_message(cfg.rig, self._seq, self.io.now_ns()))
             if plan.status == "done":
                 aside = f"; left where they are: instances {sorted(self.set_aside)}" if self.set_aside else ""
+                if self.settled:  # their error no longer counts in the plan's RMS: say so, with what they read
+                    settled = sorted((x, k) for k, x in ident.items() if x in self.settled and k in per)
+                    aside += "; settled at their goal earlier: " + ", ".join(
+                        f"instance {x} ({np.sqrt(per[k][0]):.1f} px now)" for x, k in settled)
                 return self._report("done", (plan.reason or "goal reached") + aside, plan.cost)
             if plan.status != "action":
                 return self._report("refused", plan.reason, plan.cost)
