@@ -379,7 +379,9 @@ class ClosedLoop:
     masks) what its actions achieved, judged from the next track: an action that did not move the instance
     (its centroid moved less than a third of what the plan meant) counts against it, and after
     `grasp_retries` such picks it is pushed instead, after as many such pushes it is set aside; an instance
-    near its goal whose corrections do not lower its error is set aside too (`set_aside_after`). An action the
+    near its goal whose corrections do not lower its error is set aside too (`set_aside_after`), and one seen at
+    its goal is settled (its error no longer counts) until it moves, reads far off or an action lands beside it
+    (`settled_px`). An action the
     arm refused or interrupted sends the arm home and counts against its instance the same way; after
     `max_failed_actions` in a row the loop ends `failed`."""
 

@@ -4,7 +4,8 @@ Motions (joint goals, TCP goals, primitives) become time-parameterised trajector
 configuration, checked whole (every sample, the lines between samples, per-tick velocity and acceleration)
 before the first target is sent, then streamed one control tick at a time. At every tick the e-stop, the
 watchdog (a stalled control loop) and the measured state (`StateMonitor`: jumps beyond the velocity limits,
-straying from the command) are checked. Holds and stops send only configurations that passed the same checks.
+straying from the command) are checked. A streamed motion is done when the arm has arrived at its last sample
+(`settle_tolerance_rad`, within `settle_timeout_s`), not when that sample was sent. Holds and stops send only configurations that passed the same checks.
 A backend that executes trajectories on the hardware itself (Kortex) gets the checked trajectory whole and
 calls back every control period for the same checks, plus one on how far the arm is from its plan.
 Any exception during a motion stops the arm before it propagates.
