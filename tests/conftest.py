@@ -94,6 +94,19 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def sim_rig_arm_limits() -> dict:
+    """The state checks deploy/sim.yaml gives its arm (ArmServiceConfig.limits). The bus-simulated arm's samples
+    are timed by their arrival, so a busy host that delays one makes the next seem to move faster than the arm
+    can; the rig's window and slack absorb that. Tests that move the simulated arm over the bus at full speed use
+    them; tests of forged state keep the strict defaults."""
+    from shared.apps.deployment import effective_config, load_deployment
+
+    arm = load_deployment(Path(__file__).resolve().parents[1] / "deploy" / "sim.yaml").process("arm")
+    limits = effective_config(arm).limits
+    assert limits.get("state_window_s", 0) >= 0.2, limits  # the reason for using them
+    return limits
+
+
 @pytest.fixture(scope="session")
 def synth_scene():
     from shared.core.synth import SynthScene

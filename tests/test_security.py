@@ -30,7 +30,7 @@ from shared.config import BusConfig, ConfigError
 from shared.apps.manifests import manifests
 from shared.messages import ArmCommand, ArmState, Heartbeat
 from shared.node import Heartbeats
-from tests.conftest import free_port, wait_for
+from tests.conftest import free_port, sim_rig_arm_limits, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
@@ -799,7 +799,8 @@ def test_the_real_sim_and_arm_services_behind_the_secured_router(router, certs, 
     threads = [threading.Thread(target=run_sim, daemon=True, args=(SimServiceConfig(
                    rig=RIG, task="push", seed=1, camera_rate_hz=0, bus=cfg), stop)),
                threading.Thread(target=run_arm, daemon=True, args=(ArmServiceConfig(
-                   rig=RIG, speed_scale=1.0, bus=cfg, operator_socket=str(tmp_path / "arm.sock")), stop))]
+                   rig=RIG, speed_scale=1.0, bus=cfg, operator_socket=str(tmp_path / "arm.sock"),
+                   limits=sim_rig_arm_limits()), stop))]
     for t in threads:
         t.start()
     planner, ex = Bus(cfg, RIG, "planner"), Bus(cfg, RIG, "extractor")

@@ -7,7 +7,6 @@ import stat
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -27,10 +26,7 @@ from shared.robot.kinematics import Gen3Kinematics
 from shared.robot.mount import ArmMount
 from shared.robot.operator import operator_request
 from shared.robot.primitives import top_down_pose
-from shared.apps.deployment import effective_config, load_deployment
-from tests.conftest import free_port, wait_for
-
-REPO = Path(__file__).resolve().parent.parent
+from tests.conftest import free_port, sim_rig_arm_limits, wait_for
 
 RIG = "simrig"
 VMAX = np.array(gen3.VELOCITY_LIMITS_RAD_S)
@@ -93,17 +89,6 @@ def _start(tmp_path, arm: bool = True, mount: ArmMount | None = None, **arm_kw):
     return dep, stop, threads, ok
 
 
-def _sim_rig_limits() -> dict:
-    """The state checks deploy/sim.yaml gives its arm: the bus-simulated arm's samples are timed by their
-    arrival, so a busy host that delays one sample makes the next seem to move faster than the arm can; the
-    rig's window and slack absorb that. Tests of motion at full speed use them, tests of forgery the strict
-    defaults."""
-    arm = load_deployment(REPO / "deploy" / "sim.yaml").process("arm")
-    limits = effective_config(arm).limits
-    assert limits.get("state_window_s", 0) >= 0.2, limits  # the reason for using them
-    return limits
-
-
 @pytest.fixture
 def deployment(tmp_path):
     dep, stop, threads, ok = _start(tmp_path)
@@ -113,7 +98,7 @@ def deployment(tmp_path):
 
 @pytest.fixture
 def moving_deployment(tmp_path):
-    dep, stop, threads, ok = _start(tmp_path, limits=_sim_rig_limits())
+    dep, stop, threads, ok = _start(tmp_path, limits=sim_rig_arm_limits())
     yield dep if ok else pytest.fail("sim or arm service did not start")
     _stop(dep, stop, threads)
 
@@ -156,7 +141,7 @@ def _peak_velocity_ratio(states, window_s: float = 0.5) -> float:
 
 def test_tcp_pose_is_in_the_base_frame_with_a_rotated_mount(tmp_path):
     mount = ArmMount((-0.5, 0.1, 0.0), (0.0, 0.0, np.pi / 2))
-    dep, stop, threads, ok = _start(tmp_path, mount=mount, limits=_sim_rig_limits())
+    dep, stop, threads, ok = _start(tmp_path, mount=mount, limits=sim_rig_arm_limits())
     try:
         assert ok, "services did not start"
         kin = Gen3Kinematics(mount=mount)
