@@ -504,6 +504,49 @@ def test_planner_loop_pushes_an_instance_its_picks_do_not_move():
     assert loop.push_only == {5}  # known by its goal id
 
 
+class FingersIO(ScriptedIO):
+    """ScriptedIO whose fingers, after a gripper command, close by 2 mm per 0.1 s of `sleep` for `moving_s`
+    (then they rest on the part), and whose arm is e-stopped once `estop_after_s` of sleep have passed."""
+
+    def __init__(self, track, goal, moving_s: float, estop_after_s: float = float("inf"), known: bool = True):
+        super().__init__(track, goal)
+        self.moving_s, self.estop_after_s, self.known = moving_s, estop_after_s, known
+        self.slept_s, self.opening_m = 0.0, 0.08
+
+    def sleep(self, seconds):
+        moving = max(0.0, min(seconds, self.moving_s - self.slept_s))
+        self.opening_m = max(0.0, self.opening_m - 0.02 * moving)
+        self.slept_s += seconds
+
+    def _state(self):
+        estop = self.slept_s >= self.estop_after_s
+        return dataclasses.replace(super()._state(), gripper_opening_m=self.opening_m, estop=estop,
+                                   mode="estop" if estop else "ready", gripper_known=self.known)
+
+
+@pytest.mark.parametrize("moving_s, waited_s", [(0.5, 0.8), (1.5, 1.6), (9.0, 2.8)])
+def test_a_gripper_step_waits_until_the_fingers_have_stopped(moving_s, waited_s):
+    """At least gripper_wait_s (0.8 s); fingers still closing then are waited for until they stop (one still
+    0.1 s look after they do), at most gripper_timeout_s (2 s) more; an e-stop during the wait fails it; with
+    no gripper reporting, the wait is gripper_wait_s."""
+    from shared.pipeline.planner import ActionFailed, ClosedLoop, PlannerServiceConfig, Step
+
+    track, goal, *_ = _plan_and_inputs()
+    io = FingersIO(track, goal, moving_s)
+    loop = ClosedLoop(PlannerServiceConfig(rig="p", gripper_wait_s=0.8, gripper_timeout_s=2.0), io)
+    loop.execute(Step("gripper", "close", opening_m=0.0))
+    assert io.slept_s == pytest.approx(waited_s, abs=1e-6)
+    assert io.sent[-1].kind == "gripper" and io.sent[-1].gripper_opening_m == 0.0
+    io = FingersIO(track, goal, moving_s=9.0, estop_after_s=1.15)
+    loop = ClosedLoop(PlannerServiceConfig(rig="p", gripper_wait_s=0.8, gripper_timeout_s=2.0), io)
+    with pytest.raises(ActionFailed, match="e-stop"):
+        loop.execute(Step("gripper", "close", opening_m=0.0))
+    assert io.slept_s == pytest.approx(1.2, abs=1e-6)
+    io = FingersIO(track, goal, moving_s, known=False)
+    ClosedLoop(PlannerServiceConfig(rig="p", gripper_wait_s=0.8), io).execute(Step("gripper", "open", opening_m=0.08))
+    assert io.slept_s == pytest.approx(0.8, abs=1e-6)
+
+
 def test_goal_instances_are_matched_by_descriptor_when_the_producers_ids_are_not_the_goals():
     """Masks from a segmenter number instances their own way (1, 2); the goal's label map uses 5 and 7. Each
     instance is the goal instance whose mean colour in the goal image is nearest to its keypoints' mean."""

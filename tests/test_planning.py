@@ -48,9 +48,10 @@ def assert_safe(kin, monitor, result, planner):
     """Every pose of every emitted action passes check_pose, is reached by IK in sequence and passes
     check_configuration: the check the planner claims, redone independently."""
     q = HOME_Q
-    for row in result.actions:
+    for i, row in enumerate(result.actions):
         _, first, second = decode_action(row, kin.mount)
-        poses = (planner.pick_place_poses(first, second) if result.action_type == ACTION_PICK_PLACE
+        lift = result.lifts[i] if len(result.lifts) else None
+        poses = (planner.pick_place_poses(first, second, lift) if result.action_type == ACTION_PICK_PLACE
                  else planner.push_poses(first, second))
         for pose in poses:
             monitor.check_pose(pose)
@@ -251,6 +252,31 @@ def test_planner_recovers_a_known_planar_transform(arm):
     inl = np.ones(len(pts), bool)
     inl[bad] = False
     assert cost.subset(inl).rms_px(moved[inl]) < 1.0
+
+
+@pytest.mark.parametrize("other_height_m, lift_m", [(0.16, 0.16 + 0.05), (0.04, 0.12)])
+def test_a_carried_instance_is_lifted_over_the_others(arm, other_height_m, lift_m):
+    """A 5 cm box moved past a 16 cm one: its lift (and the transfer's height) grows until its bottom passes
+    carry_clearance_m (5 cm) above the other's top; beside a 4 cm one it stays lift_m (12 cm). The loop's
+    arm steps use the planned lift."""
+    from shared.pipeline.planner import ClosedLoop, PlannerServiceConfig
+
+    kin, monitor = arm
+    pts = box_keypoints((0.0, 0.1), (0.03, 0.02, 0.025))
+    tall = box_keypoints((0.1, -0.15), (0.03, 0.03, other_height_m / 2), seed=1)
+    true = planar_matrix(np.array([0.0]), np.array([[0.08, -0.12]]), pts[:, :2].mean(0)[None])[0]
+    goal = goal_cost(np.concatenate([pts, tall]), np.eye(4))
+    goal.goal_uv[:len(pts)] = goal_cost(pts, true).goal_uv
+    planner = Planner(kin, monitor, PlannerConfig(seed=0))
+    res = planner.plan(np.concatenate([pts, tall]), np.repeat([1, 2], [len(pts), len(tall)]), goal, HOME_Q)
+    assert res.status == "action" and decode_action(res.actions[0], kin.mount)[0] == 1
+    assert res.lifts[0] == pytest.approx(lift_m, abs=0.002)
+    assert_safe(kin, monitor, res, planner)
+    loop = ClosedLoop.__new__(ClosedLoop)  # only its conversion of a plan into arm steps
+    loop.planner, loop.mount, loop.home = planner, kin.mount, HOME_Q
+    steps = {s.label: s for s in loop.action_steps(res)}
+    grasp_z = kin.mount.to_world(steps["descend"].pose)[2, 3]
+    assert kin.mount.to_world(steps["lift"].pose)[2, 3] - grasp_z == pytest.approx(res.lifts[0], abs=1e-9)
 
 
 def test_planner_pushes_towards_the_goal(arm):

@@ -116,7 +116,18 @@ parameters:
   contact_velocity_scale: {type: float, default: 0.35, about: '... and this fraction of it where the fingers touch or
       hold a part (descents, lifts, pushes, retreats): a part lifted or pushed fast slips and turns in the fingers and
       lands centimetres off.'}
-  gripper_wait_s: {type: float, default: 0.8, about: the fingers' travel after a gripper command}
+  gripper_wait_s: {type: float, default: 0.8, about: 'After a gripper command: at least gripper_wait_s (the fingers''
+      travel), then until the measured opening moves less than gripper_still_m over 0.1 s (the fingers have stopped, on
+      the part or at the target), for at most gripper_timeout_s more. A fixed wait alone lifts a part the fingers are
+      still closing on when the arm runs late (a loaded host, a slow gripper): it slips, or stays behind.'}
+  gripper_still_m: {type: float, default: 0.0005, about: 'After a gripper command: at least gripper_wait_s (the fingers''
+      travel), then until the measured opening moves less than gripper_still_m over 0.1 s (the fingers have stopped, on
+      the part or at the target), for at most gripper_timeout_s more. A fixed wait alone lifts a part the fingers are
+      still closing on when the arm runs late (a loaded host, a slow gripper): it slips, or stays behind.'}
+  gripper_timeout_s: {type: float, default: 2.0, about: 'After a gripper command: at least gripper_wait_s (the fingers''
+      travel), then until the measured opening moves less than gripper_still_m over 0.1 s (the fingers have stopped, on
+      the part or at the target), for at most gripper_timeout_s more. A fixed wait alone lifts a part the fingers are
+      still closing on when the arm runs late (a loaded host, a slow gripper): it slips, or stays behind.'}
   settle_s: {type: float, default: 0.5, about: 'after coming home, before the scene counts as settled'}
   motion_timeout_s: {type: float, default: 60.0, about: an action the arm does not report done by then ends the loop}
   track_timeout_s: {type: float, default: 60.0, about: waiting for a fresh track after an action}

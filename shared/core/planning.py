@@ -113,6 +113,13 @@ class PlannerConfig:
     tall_part_fraction: float = 0.6
     approach_m: float = 0.1
     lift_m: float = 0.12
+    # A carried instance's bottom (the table it stood on: its keypoints only cover what the cameras see) passes
+    # carry_clearance_m above the top keypoint of every other instance: the lift (and the height of the
+    # transfer) grows from lift_m as far as max_lift_m for that. The margin covers the parts the keypoints
+    # miss and the lean of a long part in the fingers (a shoe carried at lift_m over another shoe, 10° off
+    # level, swept it off the table).
+    carry_clearance_m: float = 0.05
+    max_lift_m: float = 0.25
     place_clearance_m: float = 0.01  # a placed instance keeps this far from the others (xy)
     aside_step_m: float = 0.02  # the grid an instance in the way is put aside on ...
     aside_margin_m: float = 0.02  # ... this much further from where it was in the way than it needs to be,
@@ -148,6 +155,9 @@ class PlannerConfig:
             raise ValueError("tolerance_px > 0, push_horizon ≥ 1 and max_safety_candidates ≥ 1 required")
         if self.defer_near_px < 0:
             raise ValueError(f"defer_near_px must be ≥ 0, got {self.defer_near_px}")
+        if self.carry_clearance_m < 0 or self.max_lift_m < self.lift_m:
+            raise ValueError(f"carry_clearance_m must be ≥ 0 and max_lift_m ≥ lift_m, got {self.carry_clearance_m}, "
+                             f"{self.max_lift_m} (lift_m {self.lift_m})")
 
 
 @dataclass
@@ -159,7 +169,8 @@ class PlanResult:
     the configuration the arm had when planning; predicted_points (T, N, 3) world keypoints after each
     action; cost the Eq. 10 cost now and predicted_costs (T,) after each action (px²); stage the active goal
     stage; openings (T,) how far the gripper opens for each pick-and-place (it opens only as wide as the
-    object needs, so that the fingers stay clear of its neighbours; 0 for a push)."""
+    object needs, so that the fingers stay clear of its neighbours; 0 for a push); lifts (T,) how high above
+    its grasp and its place each pick-and-place carries the instance (m; empty: PlannerConfig.lift_m)."""
 
     status: str
     action_type: str
@@ -173,6 +184,7 @@ class PlanResult:
     stage: int = 0
     notes: list = field(default_factory=list)
     openings: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per action, metres (0: closed, a push)
+    lifts: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per pick-and-place, its lift (m; see carry_lift)
 
     @property
     def next_action(self) -> np.ndarray | None:
@@ -354,19 +366,33 @@ class Planner:
         out[2, 3] += dz
         return out
 
-    def pick_place_poses(self, grasp: np.ndarray, place: np.ndarray) -> list:
+    def pick_place_poses(self, grasp: np.ndarray, place: np.ndarray, lift_m: float | None = None) -> list:
         """The TCP poses (world) `grasp_and_place` passes through: pre-grasp, grasp, lift, pre-place, place,
-        retreat; after a place that is not top-down (an instance stood up), a seventh: above the retreat
-        with the wrist turned back to top-down, so that the way home starts from a top-down configuration
-        (a joint move from the turned wrist swings the fingers through the table)."""
+        retreat (lift and pre-place lift_m above grasp and place; None: PlannerConfig.lift_m); after a place
+        that is not top-down (an instance stood up), a seventh: above the retreat with the wrist turned back
+        to top-down, so that the way home starts from a top-down configuration (a joint move from the turned
+        wrist swings the fingers through the table)."""
         c = self.cfg
-        poses = [self._raised(grasp, c.approach_m), grasp, self._raised(grasp, c.lift_m),
-                 self._raised(place, c.lift_m), place, self._raised(place, c.approach_m)]
+        lift = c.lift_m if lift_m is None else float(lift_m)
+        poses = [self._raised(grasp, c.approach_m), grasp, self._raised(grasp, lift),
+                 self._raised(place, lift), place, self._raised(place, c.approach_m)]
         if place[2, 2] > -0.9:  # the TCP's z axis is not pointing down
             # The fingers keep their closing direction (the TCP's y): only the turn about it is undone.
             back = top_down_pose(place[:3, 3], math.atan2(place[1, 1], place[0, 1]) - math.pi / 2)
             poses.append(self._raised(back, c.approach_m + c.lift_m))
         return poses
+
+    def carry_lift(self, grasp: np.ndarray, carried: np.ndarray, others: np.ndarray) -> float:
+        """How far above its grasp (m) an instance (keypoints carried (n, 3) world, grasped at `grasp` (4, 4)
+        world) is lifted to be carried: lift_m, or as much more (up to max_lift_m) as its bottom (the table,
+        or its lowest keypoint if lower) needs to pass carry_clearance_m above the highest of `others` (m, 3)
+        world."""
+        c = self.cfg
+        if not len(others):
+            return c.lift_m
+        bottom = min(float(np.min(carried[:, 2])) if len(carried) else np.inf, self.grasps.table_z_m)
+        need = float(np.max(others[:, 2])) + c.carry_clearance_m - bottom
+        return float(min(max(c.lift_m, need), c.max_lift_m))
 
     def push_poses(self, start: np.ndarray, end: np.ndarray) -> list:
         """The TCP poses (world) `push` passes through: approach, stroke start, stroke end, retreat."""
@@ -490,7 +516,7 @@ class Planner:
             return self._empty("refused", ACTION_PICK_PLACE, 0.0, 0, "; ".join(notes) or "nothing to do", notes)
         state = points.copy()
         q = q0.copy()
-        rows, poses, preds, costs, sols, openings = [], [], [], [], [], []
+        rows, poses, preds, costs, sols, openings, lifts = [], [], [], [], [], [], []
         remaining = dict(options)
         while remaining:
             gain = {k: o["weight"] * (o["now"] - o["cs"][0]) for k, o in remaining.items()}
@@ -510,8 +536,9 @@ class Planner:
                 for k in order:
                     notes.append(f"instance {k}: {remaining[k].get('reason', 'no safe pick-and-place')}")
                 break
-            k, (grasp, place, qs, moved) = chosen
+            k, (grasp, place, qs, moved, lift) = chosen
             openings.append(remaining[k]["opening"])
+            lifts.append(lift)
             del remaining[k]
             state = moved
             rows.append(self.encode(k, grasp, place))
@@ -523,12 +550,12 @@ class Planner:
         if not rows:
             return self._empty("refused", ACTION_PICK_PLACE, 0.0, 0, "; ".join(notes), notes)
         return PlanResult("action", ACTION_PICK_PLACE, np.stack(rows), np.stack(poses), np.stack(preds), 0.0,
-                          np.array(costs), sols, "", 0, notes, np.array(openings))
+                          np.array(costs), sols, "", 0, notes, np.array(openings), np.array(lifts))
 
     def _safe_pick_place(self, k, opt, state, instance, q, overlap_ok: bool):
         """The best of instance k's candidates (the CEM's, by cost) that is screened feasible, does not land
         on another instance (unless overlap_ok), keeps the fingers off the others at the grasp and at the
-        place, and passes the safety layer from q: (grasp, place, joint solutions, predicted state) or None
+        place, and passes the safety layer from q: (grasp, place, joint solutions, predicted state, lift) or None
         (the reason is kept in opt['reason'])."""
         c = self.cfg
         sel = opt["sel"]
@@ -563,9 +590,10 @@ class Planner:
     def _safe_grasp_place(self, grasp, tf, opening, state, instance, sel, others3, q):
         """The grasp (or the same turned by 180°: a parallel gripper) carried by the planar motion tf: fingers
         clear of the others at both ends, then the safety layer → (grasp, place, joint solutions, predicted
-        state), or the reason it failed."""
+        state, lift m (carry_lift)), or the reason it failed."""
         c = self.cfg
         reason = "no safe pick-and-place"
+        lift = self.carry_lift(grasp, state[sel], others3)
         for flip in (0.0, math.pi):
             g = grasp.copy()
             if flip:
@@ -575,10 +603,10 @@ class Planner:
             if self.fingers_hit(g, others3, opening) or self.fingers_hit(place, others3, opening):
                 reason = "the fingers would come down on another instance"
                 continue
-            ok, qs, why = self.check_poses(self.pick_place_poses(g, place), q)
+            ok, qs, why = self.check_poses(self.pick_place_poses(g, place, lift), q)
             if ok:
                 moved = self.pick_place_model.predict(state, instance, [instance[sel[0]]], g[None], place[None])[0]
-                return g, place, qs, moved
+                return g, place, qs, moved, lift
             reason = f"unsafe: {why}"
         return reason
 
@@ -615,12 +643,12 @@ class Planner:
                     continue
                 found = self._place_aside(j, sel, g, (kind, keep), points, instance, cost_fn, aligns, q0)
                 if found is not None:
-                    grasp, place, qs, moved = found
+                    grasp, place, qs, moved, lift = found
                     note = f"instance {j}: moved aside for instance {k} ({'its placement' if kind == 'spot' else 'its grasp'})"
                     return PlanResult("action", ACTION_PICK_PLACE, self.encode(j, grasp, place)[None],
                                       np.stack([grasp, place])[None], moved[None], 0.0,
                                       np.array([float(cost_fn(moved))]), [np.stack(qs)], "", 0, notes + [note],
-                                      np.array([g.opening_m]))
+                                      np.array([g.opening_m]), np.array([lift]))
         return None
 
     def _place_aside(self, blocker: int, rows: np.ndarray, grasp: Grasp, keep_clear_of: tuple, points, instance,
@@ -629,7 +657,7 @@ class Planner:
         way: clear of every instance and of `keep_clear_of`, ("spot", (m, 3) world points another instance's
         placement needs) or ("grasp", the blocked Grasp whose fingers would come down on it); turned as its goal
         alignment (aligns) says, the candidates nearest its own goal first. (grasp pose, place pose,
-        configurations, moved keypoints) of the first one the safety layer passes from q_start, or None."""
+        configurations, moved keypoints, lift) of the first one the safety layer passes from q_start, or None."""
         kind, keep = keep_clear_of
         c = self.cfg
         pts = points[rows]

@@ -103,7 +103,13 @@ class PlannerServiceConfig:
     # ... and this fraction of it where the fingers touch or hold a part (descents, lifts, pushes, retreats):
     # a part lifted or pushed fast slips and turns in the fingers and lands centimetres off.
     contact_velocity_scale: float = 0.35
-    gripper_wait_s: float = 0.8  # the fingers' travel after a gripper command
+    # After a gripper command: at least gripper_wait_s (the fingers' travel), then until the measured opening
+    # moves less than gripper_still_m over 0.1 s (the fingers have stopped, on the part or at the target), for
+    # at most gripper_timeout_s more. A fixed wait alone lifts a part the fingers are still closing on when
+    # the arm runs late (a loaded host, a slow gripper): it slips, or stays behind.
+    gripper_wait_s: float = 0.8
+    gripper_still_m: float = 0.0005
+    gripper_timeout_s: float = 2.0
     settle_s: float = 0.5  # after coming home, before the scene counts as settled
     motion_timeout_s: float = 60.0  # an action the arm does not report done by then ends the loop
     track_timeout_s: float = 60.0  # waiting for a fresh track after an action
@@ -140,6 +146,8 @@ class PlannerServiceConfig:
             raise ValueError("set_aside_after must be ≥ 0 and correction_px > 0")
         if self.settled_px < 0 or self.settled_move_m <= 0 or self.settled_contact_m < 0:
             raise ValueError("settled_px must be ≥ 0 (0: off), settled_move_m > 0 and settled_contact_m ≥ 0")
+        if self.gripper_wait_s < 0 or self.gripper_still_m <= 0 or self.gripper_timeout_s < 0:
+            raise ValueError("gripper_wait_s and gripper_timeout_s must be ≥ 0, gripper_still_m > 0")
         if self.grasp_retries < 1 or self.max_failed_actions < 1:
             raise ValueError("grasp_retries and max_failed_actions must be ≥ 1")
         if self.refine_goal_camera and not self.cameras:
@@ -453,7 +461,8 @@ class ClosedLoop:
         _, first, second = decode_action(plan.next_action, self.mount)
         base = self.mount.to_base
         if plan.action_type == ACTION_PICK_PLACE:
-            poses = self.planner.pick_place_poses(first, second)
+            lift = float(plan.lifts[0]) if len(plan.lifts) else None  # as high as the planner checked
+            poses = self.planner.pick_place_poses(first, second, lift)
             pre, grasp, lift, pre_place, place, retreat = poses[:6]
             # Only as wide as the planner checked the fingers clear the neighbours at.
             opening = float(plan.openings[0]) if len(plan.openings) and plan.openings[0] > 0 else OPEN_M
@@ -500,12 +509,8 @@ class ClosedLoop:
         cmd = self._command(step)
         sent_ns = cmd.stamp_ns
         self.io.send(cmd)
-        if step.kind == "gripper":  # the fingers' travel: the arm reports no completion for it
-            self._sleep(self.cfg.gripper_wait_s)
-            s = self.io.arm_state()
-            if s is not None and (s.estop or s.mode in ("estop", "fault")):
-                raise ActionFailed(f"{step.label}: the arm is in {s.mode} (e-stop)")
-            self._refused(step, sent_ns)
+        if step.kind == "gripper":  # the arm reports no completion for it: the fingers are watched
+            self._gripper_stopped(step, sent_ns)
             return
         deadline = time.monotonic() + self.cfg.motion_timeout_s
         while True:
@@ -520,6 +525,36 @@ class ClosedLoop:
             if time.monotonic() > deadline:
                 raise ActionFailed(f"{step.label}: not executed within {self.cfg.motion_timeout_s:g} s")
             self.stop.wait(0.02)
+
+    def _gripper_stopped(self, step: Step, sent_ns: int) -> None:
+        """Wait gripper_wait_s, then until the measured opening moves less than gripper_still_m over 0.1 s (at
+        most gripper_timeout_s more; the first look 0.1 s before the wait ends); raises ActionFailed on an
+        e-stop or a refusal of the command."""
+        cfg, poll_s = self.cfg, 0.1
+        self._sleep(max(0.0, cfg.gripper_wait_s - poll_s))
+        last, waited = None, 0.0
+        while True:
+            s = self.io.arm_state()
+            if s is not None and (s.estop or s.mode in ("estop", "fault")):
+                raise ActionFailed(f"{step.label}: the arm is in {s.mode} (e-stop)")
+            self._refused(step, sent_ns)
+            if s is None or not s.gripper_known:  # nothing reports the fingers: the fixed wait is all there is
+                if last is None:
+                    self._sleep(min(poll_s, cfg.gripper_wait_s))
+                return
+            opening = float(s.gripper_opening_m)
+            if last is not None and abs(opening - last) <= cfg.gripper_still_m:
+                if waited > poll_s + 1e-9:
+                    log.info("%s: the fingers stopped at %.1f mm, %.1f s after the wait", step.label,
+                             1000 * opening, waited - poll_s)
+                return
+            if waited >= cfg.gripper_timeout_s + poll_s - 1e-9:
+                log.warning("%s: the fingers still move (%.1f mm) %.1f s after the command", step.label,
+                            1000 * opening, max(0.0, cfg.gripper_wait_s - poll_s) + waited)
+                return
+            last = opening
+            self._sleep(poll_s)
+            waited += poll_s
 
     # -- the loop --------------------------------------------------------------------------------------------
     def run(self) -> LoopStatus:
