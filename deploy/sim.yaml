@@ -18,6 +18,9 @@ processes:
     set: [task=rearrange, seed=11, camera_rate_hz=1.0]
   # The extraction pool: a dispatcher hands each camera frame to one of the extractor workers (DAISY, the
   # weight-free descriptor); fusion, the tracker and the planner use the same descriptors.
+  # The perception processes run at niceness 5: on a machine with few cores the simulated physics and the
+  # arm's control loop, which must keep to the wall clock, get the cores first (a starved physics thread
+  # catches up in bursts, and the arm follows its stream in jerks).
   dispatcher:
     service: dispatcher
     config: deploy/services/dispatcher.yaml
@@ -25,9 +28,11 @@ processes:
     service: extractor
     config: deploy/services/extractor.yaml
     replicas: 2
+    nice: 5
   fusion:
     service: fusion
     config: deploy/services/fusion.yaml
+    nice: 5
     # 60 keypoints per instance: fewer leave thin objects (a fork) short of their silhouette in the goal.
     # The simulated tasks put object centres up to 0.3 m either side of the table's middle, and a shoe or a
     # fork reaches 12 cm from its centre: the box must hold all of it, or the cut-off part slides the
@@ -36,6 +41,7 @@ processes:
   tracker:
     service: tracker
     config: deploy/services/tracker.yaml
+    nice: 5
     set: ['features={type: daisy}', reinit_after_s=5]
   planner:
     service: planner

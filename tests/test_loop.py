@@ -68,6 +68,13 @@ def test_a_deployment_file_names_what_is_wrong(tmp_path):
     bad.write_text("name: x\nprocesses:\n  sim: {service: sim, config: deploy/services/missing.yaml}\n")
     with pytest.raises(ValueError, match="missing.yaml"):
         load_deployment(bad)
+    for nice in ("-5", "20", "'5'"):  # only ever a lower priority, as an integer
+        bad.write_text(f"name: x\nprocesses:\n  sim: {{service: sim, nice: {nice}}}\n")
+        with pytest.raises(ValueError, match="nice must be an integer in 0…19"):
+            load_deployment(bad)
+    # The default deployment yields the cores to the physics and the arm: perception runs nicer.
+    dep = load_deployment("deploy/sim.yaml")
+    assert {p.name: p.nice for p in dep.processes if p.nice} == {"extractor": 5, "fusion": 5, "tracker": 5}
 
 
 def test_make_demo_runs_the_default_deployment_over_zenoh():
@@ -951,12 +958,13 @@ processes:
 
 
 def test_a_supervised_process_runs_in_its_folder_and_stops_with_term_then_kill(tmp_path):
-    """The one launcher (`d3f up`'s, the benchmark's): the child runs in `cwd` with its output in its log;
-    `stop` ends a process that obeys SIGTERM at once and kills one that ignores it after `kill_after_s`."""
+    """The one launcher (`d3f up`'s, the benchmark's): the child runs in `cwd` at its niceness (here 3 more
+    than ours) with its output in its log; `stop` ends a process that obeys SIGTERM at once and kills one that ignores it after `kill_after_s`."""
     from shared.apps.deployment import Supervised
 
     obeys = Supervised("obeys", [sys.executable, "-c", "import os, time; print(os.getcwd(), flush=True); "
-                                 "time.sleep(60)"], tmp_path / "logs" / "obeys.log", dict(os.environ), cwd=tmp_path)
+                                 "print('niceness', os.nice(0), flush=True); time.sleep(60)"],
+                       tmp_path / "logs" / "obeys.log", dict(os.environ), cwd=tmp_path, nice=3)
     ignores = Supervised("ignores", [sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, "
                                      "signal.SIG_IGN); print('ign' + 'oring', flush=True); time.sleep(60)"],
                          tmp_path / "logs" / "ignores.log", dict(os.environ))
@@ -965,6 +973,7 @@ def test_a_supervised_process_runs_in_its_folder_and_stops_with_term_then_kill(t
         p.start()
     try:
         assert wait_for(lambda: f"\n{tmp_path}\n" in obeys.log_path.read_text(), 20), obeys.log_path.read_text()
+        assert wait_for(lambda: f"niceness {os.nice(0) + 3}" in obeys.log_path.read_text(), 20)
         assert wait_for(lambda: "ignoring" in ignores.log_path.read_text(), 20)  # (the log's header has the code)
         assert obeys.pid > 0 and not obeys.exited()
         t0 = time.monotonic()

@@ -110,14 +110,27 @@ def run(cfg: SimServiceConfig, stop: threading.Event, bus: Bus | None = None) ->
         every = max(1, int(round(1 / (cfg.state_rate_hz * period))))
         start = time.monotonic()
         sim_s = 0.0
+        # How far the physics fell behind the wall clock, reported every 10 s when it did (a starved physics
+        # thread catches up in bursts: the arm then follows its stream in jerks).
+        lag = dict(max_s=0.0, catch_ups=0, dropped_s=0.0, since=start)
         while not (stop.is_set() or halt.is_set()):
             t0 = time.monotonic()
             # Real time: a thread starved for a while (a loaded host) catches up in bounded steps, so the
             # simulated arm keeps pace with the trajectories streamed to it in wall-clock time.
-            dt = min(max(period, (t0 - start) - sim_s), 5 * period)
+            behind = (t0 - start) - sim_s
+            dt = min(max(period, behind), 5 * period)
             sim_s += dt
+            lag["max_s"] = max(lag["max_s"], behind)
+            lag["catch_ups"] += dt > 1.5 * period
             if (t0 - start) - sim_s > 1.0:
+                lag["dropped_s"] += (t0 - start) - sim_s - 1.0
                 sim_s = (t0 - start) - 1.0  # more than a second behind: drop it rather than race
+            if t0 - lag["since"] >= 10.0:
+                if lag["max_s"] > 0.05:
+                    log.info("physics behind the wall clock by up to %.0f ms in the last %.0f s (%d catch-up "
+                             "steps, %.1f s dropped)", 1000 * lag["max_s"], t0 - lag["since"], lag["catch_ups"],
+                             lag["dropped_s"])
+                lag.update(max_s=0.0, catch_ups=0, dropped_s=0.0, since=t0)
             with lock:
                 world.step(dt)
                 s = world.arm_state()

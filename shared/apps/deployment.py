@@ -17,13 +17,15 @@ from shared.apps.manifests import ANY, PRODUCED_BY, key_pattern, manifests
 @dataclass(frozen=True)
 class ProcessSpec:
     """One process of a deployment: a service, its config file and `--set` overrides; `replicas` copies
-    (extraction workers), each named `<name>-<i>` when more than one."""
+    (extraction workers), each named `<name>-<i>` when more than one; `nice` its scheduling niceness (0–19,
+    Linux `nice`: a higher one yields the cores to the others when they are short)."""
 
     name: str
     service: str
     config: str | None = None
     set: tuple[str, ...] = ()
     replicas: int = 1
+    nice: int = 0
 
     def instances(self) -> list[str]:
         return [self.name] if self.replicas == 1 else [f"{self.name}-{i}" for i in range(self.replicas)]
@@ -67,7 +69,7 @@ def load_deployment(path: str | Path) -> DeploymentSpec:
         where = f"{path}: processes.{name}"
         if not isinstance(spec, dict) or "service" not in spec:
             raise ValueError(f"{where}: needs `service`")
-        bad = set(spec) - {"service", "config", "set", "replicas"}
+        bad = set(spec) - {"service", "config", "set", "replicas", "nice"}
         if bad:
             raise ValueError(f"{where}: unknown keys {sorted(bad)}")
         if spec["service"] not in known:
@@ -81,8 +83,11 @@ def load_deployment(path: str | Path) -> DeploymentSpec:
         replicas = int(spec.get("replicas", 1))
         if replicas < 1:
             raise ValueError(f"{where}: replicas must be ≥ 1")
+        nice = spec.get("nice", 0)
+        if not isinstance(nice, int) or isinstance(nice, bool) or not 0 <= nice <= 19:
+            raise ValueError(f"{where}: nice must be an integer in 0…19 (only a lower priority), got {nice!r}")
         procs.append(ProcessSpec(str(name), spec["service"], None if config is None else str(_resolve(path, config)),
-                                 tuple(sets), replicas))
+                                 tuple(sets), replicas, nice))
     return DeploymentSpec(str(raw.get("name", path.stem)), str(raw.get("rig", "default")), tuple(procs),
                           str(router.get("host", "127.0.0.1")), int(router.get("port", 0)),
                           str(raw.get("log_dir", "outputs/logs")), path)
@@ -155,13 +160,25 @@ def _die_with_parent() -> None:
         pass
 
 
+def _child_setup(nice: int):
+    """What a supervised child does before exec: die with the supervisor, then take its niceness."""
+    import os
+
+    def setup() -> None:
+        _die_with_parent()
+        if nice:
+            os.nice(nice)
+
+    return setup
+
+
 class Supervised:
     """One supervised process: its command, log file, restarts with back-off (1 s doubling to
     `max_backoff_s`, reset after `stable_s` of running)."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, env: dict, max_backoff_s: float = 30.0,
-                 stable_s: float = 30.0, cwd: str | Path | None = None):
-        self.name, self.argv, self.log_path, self.env, self.cwd = name, argv, log_path, env, cwd
+                 stable_s: float = 30.0, cwd: str | Path | None = None, nice: int = 0):
+        self.name, self.argv, self.log_path, self.env, self.cwd, self.nice = name, argv, log_path, env, cwd, nice
         self.max_backoff_s, self.stable_s = max_backoff_s, stable_s
         self.proc = None
         self.started_at = 0.0
@@ -180,7 +197,7 @@ class Supervised:
         log.flush()
         self.proc = subprocess.Popen(self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      env=self.env, cwd=self.cwd, start_new_session=True,
-                                     preexec_fn=_die_with_parent)
+                                     preexec_fn=_child_setup(self.nice))
         log.close()  # the child holds its own descriptor
         self.started_at = time.monotonic()
 
@@ -272,7 +289,7 @@ class Supervisor:
                     argv += ["--config", proc.config]
                 for item in self.overrides(proc) + list(self.extra_sets.get(proc.name, ())):
                     argv += ["--set", item]
-                self.procs.append(Supervised(inst, argv, self.log_dir / f"{inst}.log", env))
+                self.procs.append(Supervised(inst, argv, self.log_dir / f"{inst}.log", env, nice=proc.nice))
         self.heartbeats: dict[str, object] = {}  # service → (arrival monotonic, Heartbeat)
         self.bus = None
         self._lock = threading.Lock()
