@@ -382,11 +382,11 @@ class Planner:
             poses.append(self._raised(back, c.approach_m + c.lift_m))
         return poses
 
-    def carry_lift(self, grasp: np.ndarray, carried: np.ndarray, others: np.ndarray) -> float:
-        """How far above its grasp (m) an instance (keypoints carried (n, 3) world, grasped at `grasp` (4, 4)
-        world) is lifted to be carried: lift_m, or as much more (up to max_lift_m) as its bottom (the table,
-        or its lowest keypoint if lower) needs to pass carry_clearance_m above the highest of `others` (m, 3)
-        world."""
+    def carry_lift(self, carried: np.ndarray, others: np.ndarray) -> float:
+        """How far above its grasp (m) an instance (keypoints carried (n, 3) world) is lifted to be carried:
+        lift_m, or as much more (up to max_lift_m) as its bottom (the table, or its lowest keypoint if lower)
+        needs to pass carry_clearance_m above the highest of `others` (m, 3) world. It rises with the TCP, so
+        the grasp's height does not enter."""
         c = self.cfg
         if not len(others):
             return c.lift_m
@@ -593,7 +593,7 @@ class Planner:
         state, lift m (carry_lift)), or the reason it failed."""
         c = self.cfg
         reason = "no safe pick-and-place"
-        lift = self.carry_lift(grasp, state[sel], others3)
+        lift = self.carry_lift(state[sel], others3)
         for flip in (0.0, math.pi):
             g = grasp.copy()
             if flip:
