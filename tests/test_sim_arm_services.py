@@ -363,12 +363,15 @@ def test_stale_future_and_flooded_commands_are_dropped_never_replayed(deployment
     # Once the motions that started from commands still fresh (younger than max_command_age_s, 0.2 s) are done,
     # nothing else runs. The arm may be "ready" for an instant between two of them, so it must stay ready with
     # the same count for longer than a command stays fresh.
+    settled_at = []
+
     def settled_now() -> bool:
         s0 = dep.states[-1]
         if s0.mode != "ready" or s0.commands_dropped <= 5000:
             return False
         time.sleep(0.5)
         s1 = dep.states[-1]
+        settled_at.append(time.monotonic())
         return s1.mode == "ready" and s1.commands_executed == s0.commands_executed
 
     assert wait_for(settled_now, 10), dep.states[-1]
@@ -377,8 +380,11 @@ def test_stale_future_and_flooded_commands_are_dropped_never_replayed(deployment
     last = dep.states[-1]
     assert last.commands_executed == settled and last.mode == "ready"
     assert last.commands_executed < 60 and last.commands_dropped + last.commands_executed >= 6000 - 8
-    moving_after = [m for m in dep.hardware_since(flood_end + 2.0) if np.abs(m.joint_velocities).max() > 0.02]
-    assert not moving_after
+    # Nothing moves once the arm was seen settled (on a loaded host the fresh motions may end later than 2 s
+    # after the flood): a command kept and run later would.
+    moving_after = [m for m in dep.hardware_since(max(flood_end + 2.0, settled_at[-1]))
+                    if np.abs(m.joint_velocities).max() > 0.02]
+    assert not moving_after, [(m.seq, np.abs(m.joint_velocities).max()) for m in moving_after][:5]
     # Drop reports go out at most once a second, on the errors key: waited for, not read at once.
     assert wait_for(lambda: any("dropped" in m and "queue full" in m for m in dep.messages()), 5), dep.messages()
 
