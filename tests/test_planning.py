@@ -487,6 +487,41 @@ def test_grasps_close_across_the_part_between_the_fingers(arm):
     assert g.pose is None and "wider than the gripper" in g.reason
 
 
+def test_the_fingers_close_square_to_a_turned_part(arm):
+    """Flat-sided parts turn in the fingers until they lie square to the pads: the grasp's yaw is the part's
+    own axis, not the nearest of a few set directions (a fork grasped 1.7° off its axis arrived 1.7° off its
+    goal). A fork's narrowest direction is no guide (its head makes every direction within a few degrees
+    about as narrow): its principal axis is; a box's is the normal of its faces."""
+    kin, monitor = arm
+    planner = Planner(kin, monitor)
+    rng = np.random.default_rng(3)
+
+    def turned(pts, deg, about):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        out = pts.copy()
+        rel = pts[:, :2] - about
+        out[:, :2] = rel @ np.array([[c, -s], [s, c]]).T + about
+        return out
+
+    def yaw_error_deg(pose, deg):  # the TCP's x axis against the part's axis, modulo the half turn
+        return abs(math.remainder(math.degrees(math.atan2(pose[1, 0], pose[0, 0])) - deg, 180.0))
+
+    handle = box_keypoints((-0.07, 0.1), (0.07, 0.009, 0.003), 120)
+    head = box_keypoints((0.008, 0.1), (0.008, 0.024, 0.003), 40, 1)
+    tines = np.vstack([box_keypoints((0.046, 0.1 + y), (0.03, 0.0015, 0.003), 12, 2 + i)
+                       for i, y in enumerate((-0.02, 0.0, 0.02))])
+    fork = np.vstack([handle, head, tines])
+    fork = fork + rng.normal(0, 0.0007, fork.shape) * [1, 1, 0]
+    box = box_keypoints((0.0, 0.1), (0.04, 0.025, 0.03), 300)
+    for deg in (36.66, 121.3, -7.8):
+        g = planner.plan_grasp(turned(fork, deg, np.array([0.0, 0.1])))
+        assert g.pose is not None, g.reason
+        assert yaw_error_deg(g.pose, deg) < 0.5, (deg, g.pose[:3, :3])
+        g = planner.plan_grasp(turned(box, deg, np.array([0.0, 0.1])))
+        assert g.pose is not None, g.reason
+        assert yaw_error_deg(g.pose, deg) < 0.5, (deg, g.pose[:3, :3])
+
+
 def test_a_part_taller_than_the_rest_is_held_by_its_middle_not_by_its_end_near_the_centre_of_mass(arm):
     """A shoe as the simulator builds them: a sole wider than the gripper opens, a low heel behind and a tall
     toe box in front. Its centre of mass lies between them, where the fingers would hold the toe box's

@@ -12,15 +12,24 @@ import numpy as np
 from shared.core.rigid import top_down_pose
 
 
-def grasp_axis(xy: np.ndarray, step_deg: float = 5.0, tolerance_m: float = 0.002) -> np.ndarray:
-    """The unit direction (2,) a parallel grasp of points xy (n, 2) should close across (its "long axis"):
-    of the directions whose width across is within tolerance of the narrowest, the middle of the widest
-    such range. A box's faces give one narrow direction; a mug's body is as narrow in every direction but
-    the handle's, and the middle of that range keeps the fingers away from the handle; a shoe's or a fork's
-    length gives one."""
+def grasp_axis(xy: np.ndarray, step_deg: float = 0.5, tolerance_m: float = 0.002,
+               elongation: float = 2.0) -> np.ndarray:
+    """The unit direction (2,) a parallel grasp of points xy (n, 2) should close across (its "long axis").
+
+    An elongated part (its keypoints' spread along their principal axis at least `elongation` times the
+    spread across it: a fork, a shoe) is closed across that principal axis. Its narrowest direction is no
+    guide there: a fork's head makes its width change by a quarter of a millimetre per degree, so every
+    direction within ±7° is as narrow within two millimetres, and flat-sided parts turn in the fingers until
+    they lie square to the pads (a fork grasped 1.7° off its axis arrived 1.7° off its goal). Otherwise, of
+    the directions (every step_deg) whose width across is within tolerance of the narrowest, the middle of
+    the widest such range: a box's faces give one narrow direction; a mug's body is as narrow in every
+    direction but the handle's, and the middle of that range keeps the fingers away from the handle."""
     xy = np.asarray(xy, float)
     if len(xy) < 3:
         return np.array([1.0, 0.0])
+    evals, evecs = np.linalg.eigh(np.cov((xy - xy.mean(0)).T))
+    if evals[0] > 0 and evals[1] >= elongation ** 2 * evals[0]:
+        return evecs[:, 1] * (1.0 if evecs[1, 1] >= 0 else -1.0)  # as below: in [0°, 180°)
     angles = np.radians(np.arange(0.0, 180.0, step_deg))
     across = np.stack([-np.sin(angles), np.cos(angles)], 1)
     width = np.ptp(xy @ across.T, axis=0)
