@@ -93,6 +93,11 @@ def build_spec(cfg: SimConfig, objects: list[ObjectSpec]):
     spec.option.timestep = cfg.timestep_s
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10
+    # Soft contacts let a held part creep about the fingers' closing axis under its own weight: a mug
+    # held off its centre of mass leaned 1° by the end of the lift and 4° by the end of the descent, and
+    # landed 3 mm off as it righted itself on release. A few no-slip passes hold it as pads do (level
+    # within 0.3°), for about 30% more physics time (~10 µs a step).
+    spec.option.noslip_iterations = 3
     spec.visual.global_.offwidth = max(cfg.width, 640)
     spec.visual.global_.offheight = max(cfg.height, 480)
     spec.visual.map.znear = 0.01
