@@ -156,6 +156,41 @@ def test_scripted_pick_and_place(arm_world):
     assert np.linalg.norm(p1[:2] - target) < 0.02
 
 
+def test_a_part_held_off_its_centre_of_mass_stays_level_in_the_fingers():
+    """A mug gripped through its body's axis, its handle (and so its centre of mass) to one side along the
+    pads, is carried and set down where the place pose puts it: it neither leans in the fingers as it is
+    carried (soft contacts let it creep about the closing axis: 4° by the end of the descent) nor lands
+    millimetres off as it rights itself when released."""
+    mug = make_object("mug", 5)
+    world = SimWorld(SimConfig(), [mug])
+    try:
+        world.set_object_pose(mug.name, [0.05, -0.1, 0.0], [1, 0, 0, 0])  # handle along world +x
+        world.forward()
+        world.step(0.3)
+        kin = Gen3Kinematics(base_to_world=world.base_transform)
+        ctl = ArmController(SimWorldArm(world), kin)
+        p0 = world.object_pose(mug.name)[0]
+        top = 2 * mug.extra["half_height"]
+        com = world.data.xipos[world.model.body(f"obj/{mug.name}").id]
+        assert com[0] - p0[0] > 0.004  # the grasp below is well off the centre of mass
+        grasp = top_down_pose([p0[0], p0[1], top - 0.02], 0.0)  # the fingers close along world y
+        target = np.array([-0.05, 0.15])
+        place = top_down_pose([target[0], target[1], top - 0.02 + 0.01], 0.0)
+        segs = grasp_and_place(kin, world.arm_state().q_rad, grasp, place)
+        lean = []
+        for seg in segs:
+            rep = ctl.run_segments([seg])
+            assert rep.completed, rep.reason
+            if seg.label == "descend_place":  # at the end of the descent, still held
+                lean.append(np.degrees(np.arccos(np.clip(world.object_transform(mug.name)[2, 2], -1, 1))))
+        world.step(0.5)
+        p1 = world.object_pose(mug.name)[0]
+        assert lean and lean[0] < 1.0, lean
+        assert np.linalg.norm(p1[:2] - target) < 0.0015, p1[:2] - target
+    finally:
+        world.close()
+
+
 def test_scripted_push_moves_the_object_along(arm_world):
     world, box, kin = arm_world
     ctl = ArmController(SimWorldArm(world), kin)
