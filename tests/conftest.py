@@ -150,7 +150,7 @@ def seven_scenes_descriptors(seven_scenes, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def recorded_push_episode(tmp_path_factory):
-    """A short closed-loop episode in process (push, seed 11, the deployment's loop, at most two actions),
+    """A short closed-loop episode in process (push, seed 11, the deployment's loop, at most three actions),
     recorded as the services would have put it on the bus (`d3f eval --record`): (EpisodeResult, the .mcap).
     Once per run: tests/test_evaluation.py scores it, tests/test_viewer_foxglove.py reads its recording (named to
     come after it, so that its worker finds the episode made rather than waits for it)."""
@@ -160,7 +160,7 @@ def recorded_push_episode(tmp_path_factory):
 
     def run():
         res = evaluation.run_episode("push", 11, "same", "d3fields", evaluation.EvalConfig(
-            sets=["planner.max_actions=2"], record=str(folder)))
+            sets=["planner.max_actions=3"], record=str(folder)))
         return res, folder / "push-same-d3fields-11.mcap"
 
     if not os.environ.get("PYTEST_XDIST_WORKER"):

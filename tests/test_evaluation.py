@@ -149,13 +149,13 @@ def test_an_episode_runs_the_deployments_configs_with_its_own_overrides():
 
 # Short closed-loop episodes of the deployment's loop (deploy/sim.yaml: sim-oracle masks, DAISY from the
 # extraction stage, the goal camera refined, registration), in process. Measured here: rearrange seed 11 (a box
-# and a fork) IoU 0.00 → 0.86 after two actions (0.82 after a third; 2d 0.39 after one), push seed 11 (a box)
-# 0.01 → 0.70 after two (2d 0.37 after one); Eq. 9 within 20 px 0.64 vs 0.43 and 0.87 vs 0.57. The action caps
+# and a fork) IoU 0.00 → 0.94 after two actions (2d 0.45 after one), push seed 11 (a box) 0.01 → 0.78 after
+# three (0.59 after two; 2d 0.37 after one); Eq. 9 within 20 px 0.64 vs 0.43 and 0.87 vs 0.57. The action caps
 # below keep them short.
 @pytest.fixture(scope="module")
 def short_episodes(recorded_push_episode):
     # The baseline is compared on its first look's correspondences: one action of it is enough. Push with
-    # D³Fields (two actions) is the run's recorded episode (tests/conftest.py).
+    # D³Fields (three actions) is the run's recorded episode (tests/conftest.py).
     caps = {("rearrange", "d3fields"): 2, ("rearrange", "2d"): 1, ("push", "2d"): 1}
     out = {(task, m): evaluation.run_episode(task, 11, "same", m, evaluation.EvalConfig(
         sets=[f"planner.max_actions={cap}"])) for (task, m), cap in caps.items()}
