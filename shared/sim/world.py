@@ -96,7 +96,7 @@ def build_spec(cfg: SimConfig, objects: list[ObjectSpec]):
     # Soft contacts let a held part creep about the fingers' closing axis under its own weight: a mug
     # held off its centre of mass leaned 1° by the end of the lift and 4° by the end of the descent, and
     # landed 3 mm off as it righted itself on release. A few no-slip passes hold it as pads do (level
-    # within 0.3°), for about 30% more physics time (~10 µs a step).
+    # within 0.3°), for about 30% more physics time (31 → 41 µs a step, the arm and four objects on the table).
     spec.option.noslip_iterations = 3
     spec.visual.global_.offwidth = max(cfg.width, 640)
     spec.visual.global_.offheight = max(cfg.height, 480)
