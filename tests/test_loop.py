@@ -959,7 +959,8 @@ processes:
 
 def test_a_supervised_process_runs_in_its_folder_and_stops_with_term_then_kill(tmp_path):
     """The one launcher (`d3f up`'s, the benchmark's): the child runs in `cwd` at its niceness (here 3 more
-    than ours) with its output in its log; `stop` ends a process that obeys SIGTERM at once and kills one that ignores it after `kill_after_s`."""
+    than ours) with its output in its log; `stop` ends a process that obeys SIGTERM at once and kills one that
+    ignores it after `kill_after_s`."""
     from shared.apps.deployment import Supervised
 
     obeys = Supervised("obeys", [sys.executable, "-c", "import os, time; print(os.getcwd(), flush=True); "
